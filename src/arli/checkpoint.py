@@ -1,0 +1,141 @@
+"""Atomic files: pytree checkpoints (flax msgpack), JSON and JSONL records, run config records."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import subprocess
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+from flax import serialization
+
+import arli
+
+FORMAT = "arli-checkpoint"
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> None:
+    """Write `data` to `path` via a temporary file and `os.replace` (never a half-written file)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_json(path: str | Path, obj: Any) -> None:
+    """Atomic, indented JSON."""
+    atomic_write_bytes(path, (json.dumps(obj, indent=2, default=_json_default) + "\n").encode())
+
+
+def _json_default(x):
+    if isinstance(x, (np.integer, np.floating)):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if dataclasses.is_dataclass(x):
+        return dataclasses.asdict(x)
+    raise TypeError(f"cannot serialise {type(x).__name__}")
+
+
+def write_jsonl(path: str | Path, records: list[dict]) -> None:
+    """Atomically (re)write a whole JSONL file."""
+    atomic_write_bytes(path, "".join(json.dumps(r) + "\n" for r in records).encode())
+
+
+def append_jsonl(path: str | Path, record: dict) -> None:
+    """Append one record (a torn last line is dropped by `read_jsonl`)."""
+    with open(path, "a") as f:
+        f.write(json.dumps(record) + "\n")
+        f.flush()
+
+
+def read_jsonl(path: str | Path, max_iteration: int | None = None) -> list[dict]:
+    """Records of a JSONL file, skipping a torn last line and those past `max_iteration`."""
+    out = []
+    if not Path(path).exists():
+        return out
+    for line in Path(path).read_text().splitlines():
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if max_iteration is None or rec.get("iteration", 0) <= max_iteration:
+            out.append(rec)
+    return out
+
+
+def git_commit() -> str | None:
+    """The source tree's git commit, if it is a checkout."""
+    try:
+        here = Path(__file__).resolve().parent
+        return subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5
+        ).stdout.strip() or None
+    except Exception:
+        return None
+
+
+def config_record(cfg: Any) -> dict:
+    """The resolved config with the package version and git commit (saved in every run dir)."""
+    return {"arli_version": arli.__version__, "git_commit": git_commit(), "config": dataclasses.asdict(cfg)}
+
+
+def save(path: str | Path, tree: Any, meta: dict, config: Any = None) -> None:
+    """Atomically save a pytree (all leaves as numpy) with its metadata and config."""
+    leaves = [np.asarray(x) for x in jax.tree_util.tree_leaves(tree)]
+    payload = {
+        "format": FORMAT,
+        "version": 1,
+        "meta": json.dumps(meta),
+        "config": json.dumps(dataclasses.asdict(config) if config is not None else None, default=_json_default),
+        "leaves": {str(i): x for i, x in enumerate(leaves)},
+    }
+    atomic_write_bytes(path, serialization.msgpack_serialize(payload))
+
+
+def load(path: str | Path, template: Any, config: Any = None) -> tuple[Any, dict]:
+    """Restore a pytree saved by `save` into the structure of `template`; checks shapes and config."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"no checkpoint at {path}")
+    try:
+        payload = serialization.msgpack_restore(path.read_bytes())
+    except Exception as err:
+        raise ValueError(f"{path} is not a readable arli checkpoint ({err})") from err
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise ValueError(f"{path} is not an arli checkpoint (format {payload.get('format') if isinstance(payload, dict) else None!r})")
+    if config is not None:
+        saved = json.loads(payload["config"])
+        now = json.loads(json.dumps(dataclasses.asdict(config), default=_json_default))
+        if saved != now:
+            diff = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
+            raise ValueError(
+                f"checkpoint {path} was written with a different config (fields differ: {', '.join(diff)}); "
+                "resume with the same preset and overrides, or start a new run directory"
+            )
+    leaves_t, treedef = jax.tree_util.tree_flatten(template)
+    saved_leaves = payload["leaves"]
+    if len(saved_leaves) != len(leaves_t):
+        raise ValueError(f"checkpoint {path} holds {len(saved_leaves)} arrays, expected {len(leaves_t)}")
+    leaves = []
+    for i, t in enumerate(leaves_t):
+        x = saved_leaves[str(i)]
+        if np.shape(x) != np.shape(t):
+            raise ValueError(f"checkpoint {path}: array {i} has shape {np.shape(x)}, expected {np.shape(t)}")
+        leaves.append(jax.numpy.asarray(x, dtype=np.asarray(t).dtype))
+    return jax.tree_util.tree_unflatten(treedef, leaves), json.loads(payload["meta"])

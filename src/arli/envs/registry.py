@@ -1,0 +1,40 @@
+"""Tasks by name and the base policies shipped for them."""
+
+from __future__ import annotations
+
+from importlib import resources
+from pathlib import Path
+
+from arli.config import ConfigError
+from arli.envs.base import Env
+
+
+def make_env(name: str) -> Env:
+    """`toy` or `kinetix/<level name or level JSON path>`."""
+    if name == "toy":
+        from arli.envs.toy import ToyEnv
+
+        return ToyEnv()
+    if name.startswith("kinetix/"):
+        from arli.envs.kinetix import KinetixConfig, make_kinetix
+
+        return make_kinetix(KinetixConfig(level=name.removeprefix("kinetix/")))
+    raise ConfigError(f"unknown env {name!r}; use 'toy' or 'kinetix/<level>' (e.g. kinetix/l/mjc_swimmer)")
+
+
+def shipped_policy_name(env_name: str) -> str:
+    """File name of the base policy shipped for an env."""
+    return env_name.replace("kinetix/", "kinetix_").replace("/", "_").replace(".json", "") + ".msgpack"
+
+
+def base_policy_path(env_name: str, override: str | None = None) -> Path:
+    """The base policy to load: `override` if given, else the one shipped in `arli/assets/policies`."""
+    if override is not None:
+        return Path(override)
+    path = Path(str(resources.files("arli") / "assets" / "policies" / shipped_policy_name(env_name)))
+    if not path.exists():
+        raise FileNotFoundError(
+            f"no base policy shipped for env {env_name!r} (looked for {path}); train one with "
+            f"`arli train-base --env {env_name}` and pass it with --base-policy"
+        )
+    return path

@@ -1,0 +1,342 @@
+"""Flow-matching action-chunk policy: encode / denoise / BC loss / save-load (DESIGN.md §3).
+
+Time convention (RTC Kinetix): `tau in [0, 1]`, `tau = 0` noise, `tau = 1` data,
+`x_tau = (1 - tau) w + tau A`; the network regresses `A - w`. Sampling is `K` Euler steps from
+`x_0 = w` with `dt = 1/K` at `tau_k = k/K`, a deterministic function of `(obs, w)`.
+The split `encode` (backbone, slow) / `denoise` (action expert, needs `w`) is what ARLI's timing
+uses (DESIGN.md §2). Models that run time the other way (pi0/openpi) flip it in their adapter.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import os
+import tempfile
+from typing import Any, Callable
+
+import flax.serialization
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import nnx
+from rich.progress import Progress
+
+from arli.nn import MLP
+from arli.policies import rtc
+
+FORMAT = "arli-flow-policy"
+VERSION = 1
+ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
+    "gelu": jax.nn.gelu,
+    "relu": jax.nn.relu,
+    "silu": jax.nn.silu,
+    "tanh": jnp.tanh,
+}
+_TIME_FREQS = 2.0 ** np.arange(4)  # time features: tau, sin/cos(pi f tau)
+TIME_DIM = 1 + 2 * len(_TIME_FREQS)
+
+
+@dataclasses.dataclass(frozen=True)
+class FlowPolicyConfig:
+    """Architecture and sampler of a `FlowPolicy` (saved beside its parameters)."""
+
+    obs_dim: int
+    """Size of the flat observation vector."""
+    action_dim: int
+    """Size of one action `a_i` (the chunk is `[H, action_dim]`)."""
+    H: int = 8
+    """Chunk length (actions predicted per inference call)."""
+    hidden: int = 256
+    """Width of the hidden layers of the backbone and the action expert."""
+    depth: int = 3
+    """Number of hidden layers of the backbone and of the action expert."""
+    context_dim: int = 128
+    """Size of the backbone output `context` that the action expert conditions on."""
+    num_steps: int = 5
+    """Number of Euler steps `K` of the sampler (5 Kinetix, 10 Aloha/real)."""
+    activation: str = "gelu"
+    """Hidden activation, one of gelu, relu, silu, tanh."""
+
+    def __post_init__(self):
+        for name in ("obs_dim", "action_dim", "H", "hidden", "depth", "context_dim", "num_steps"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"FlowPolicyConfig.{name}={v!r}: set it to a positive int.")
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(
+                f"FlowPolicyConfig.activation={self.activation!r}: choose one of "
+                f"{sorted(ACTIVATIONS)}."
+            )
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict of all fields."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> FlowPolicyConfig:
+        """Inverse of `to_dict`; missing optional fields take defaults, unknown ones raise."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(
+                f"FlowPolicyConfig.from_dict: unknown fields {unknown}; known: {sorted(names)}."
+            )
+        return cls(**d)
+
+
+def time_features(tau: jax.Array) -> jax.Array:
+    """Fourier features of flow time: `[..., TIME_DIM]`."""
+    tau = jnp.asarray(tau, jnp.float32)[..., None]  # [..., 1]
+    ang = jnp.pi * tau * jnp.asarray(_TIME_FREQS, jnp.float32)  # [..., F]
+    return jnp.concatenate([tau, jnp.sin(ang), jnp.cos(ang)], axis=-1)
+
+
+class FlowPolicy(nnx.Module):
+    """MLP backbone `encode` and MLP action expert `velocity` (DESIGN.md §3)."""
+
+    def __init__(self, config: FlowPolicyConfig, *, rngs: nnx.Rngs):
+        c, act = config, ACTIVATIONS[config.activation]
+        self.config = c
+        self.backbone = MLP(c.obs_dim, c.hidden, c.depth, c.context_dim, rngs=rngs, activation=act)
+        self.expert = MLP(
+            c.context_dim + c.H * c.action_dim + TIME_DIM, c.hidden, c.depth, c.H * c.action_dim,
+            rngs=rngs, activation=act,
+        )
+
+    def encode(self, obs: jax.Array) -> jax.Array:
+        """Backbone: obs `[..., obs_dim]` -> context `[..., context_dim]`."""
+        return self.backbone(obs)
+
+    def velocity(self, context: jax.Array, x: jax.Array, tau: jax.Array | float) -> jax.Array:
+        """Action expert: `(context [..., C], x [..., H, A], tau [...]) -> v [..., H, A]`."""
+        c = self.config
+        batch = x.shape[:-2]
+        tf = jnp.broadcast_to(time_features(tau), batch + (TIME_DIM,))
+        context = jnp.broadcast_to(context, batch + context.shape[-1:])
+        h = jnp.concatenate([context, x.reshape(batch + (c.H * c.action_dim,)), tf], axis=-1)
+        return self.expert(h).reshape(batch + (c.H, c.action_dim))
+
+
+def denoise(
+    policy: FlowPolicy, context: jax.Array, w: jax.Array, guidance: rtc.Guidance | None = None
+) -> jax.Array:
+    """K Euler steps from `x_0 = w` (DESIGN.md §3), RTC-guided if `guidance` (§4) -> `[H, A]`."""
+    K = policy.config.num_steps
+    dt = 1.0 / K
+
+    def step(k, x):  # x [..., H, A]
+        tau = k * dt
+        if guidance is None:
+            v = policy.velocity(context, x, tau)
+        else:
+            v = rtc.guided_velocity(lambda x_: policy.velocity(context, x_, tau), x, tau, guidance)
+        return x + dt * v
+
+    return jax.lax.fori_loop(0, K, step, jnp.asarray(w, jnp.float32))
+
+
+def sample(
+    policy: FlowPolicy, obs: jax.Array, w: jax.Array, guidance: rtc.Guidance | None = None
+) -> jax.Array:
+    """`denoise(policy, encode(obs), w, guidance)`: a deterministic function of `(obs, w)`."""
+    return denoise(policy, policy.encode(obs), w, guidance)
+
+
+def bc_loss(policy: FlowPolicy, obs: jax.Array, chunk: jax.Array, key: jax.Array) -> jax.Array:
+    """Flow-matching loss `E|v(x_tau, tau) - (A - w)|^2`, obs `[B, O]`, chunk `[B, H, A]` (§3)."""
+    key_w, key_tau = jax.random.split(key)
+    w = jax.random.normal(key_w, chunk.shape, chunk.dtype)  # [B, H, A]
+    tau = jax.random.uniform(key_tau, chunk.shape[:1], chunk.dtype)  # [B]
+    x = (1.0 - tau[:, None, None]) * w + tau[:, None, None] * chunk
+    v = policy.velocity(policy.encode(obs), x, tau)
+    return jnp.mean((v - (chunk - w)) ** 2)
+
+
+def _check_data(config: FlowPolicyConfig, obs: np.ndarray, chunks: np.ndarray) -> None:
+    c = config
+    if obs.ndim != 2 or obs.shape[1] != c.obs_dim:
+        raise ValueError(
+            f"obs has shape {obs.shape} but FlowPolicyConfig.obs_dim={c.obs_dim}; "
+            f"pass obs as [N, {c.obs_dim}] or change obs_dim."
+        )
+    if chunks.ndim != 3 or chunks.shape[1:] != (c.H, c.action_dim):
+        raise ValueError(
+            f"chunks has shape {chunks.shape} but FlowPolicyConfig.H={c.H}, "
+            f"action_dim={c.action_dim}; pass chunks as [N, {c.H}, {c.action_dim}] "
+            "or change the config."
+        )
+    if obs.shape[0] != chunks.shape[0] or obs.shape[0] == 0:
+        raise ValueError(
+            f"obs has {obs.shape[0]} rows and chunks {chunks.shape[0]}; need the same N >= 1."
+        )
+
+
+@functools.partial(jax.jit, static_argnames=("graphdef", "lr", "bs"))
+def _bc_epoch(graphdef, params, opt_state, obs, chunks, shuffle_rng, loss_rng, epoch, *, lr, bs):
+    """One shuffled epoch of Adam steps in a scan; module-level so equal setups share a compile."""
+    tx = optax.adam(lr)
+    n = obs.shape[0]
+    nb = n // bs  # the remainder is dropped per epoch; reshuffling covers it across epochs
+    perm = jax.random.permutation(jax.random.fold_in(shuffle_rng, epoch), n)[: nb * bs]
+
+    def update(carry, inp):
+        params, opt_state = carry
+        idx, step = inp  # [bs], []
+        key = jax.random.fold_in(loss_rng, epoch * nb + step)
+        loss_fn = lambda p: bc_loss(nnx.merge(graphdef, p), obs[idx], chunks[idx], key)
+        loss, grads = jax.value_and_grad(loss_fn)(params)
+        updates, opt_state = tx.update(grads, opt_state, params)
+        return (optax.apply_updates(params, updates), opt_state), loss
+
+    (params, opt_state), losses = jax.lax.scan(
+        update, (params, opt_state), (perm.reshape(nb, bs), jnp.arange(nb))
+    )
+    return params, opt_state, losses.mean()
+
+
+def train_bc(
+    config: FlowPolicyConfig,
+    obs,
+    chunks,
+    *,
+    seed: int,
+    epochs: int,
+    batch_size: int = 256,
+    lr: float = 3e-4,
+    progress: bool = True,
+) -> tuple[FlowPolicy, list[float]]:
+    """BC by flow matching with Adam (DESIGN.md §3); returns (policy, per-epoch mean losses)."""
+    obs, chunks = np.asarray(obs, np.float32), np.asarray(chunks, np.float32)
+    _check_data(config, obs, chunks)
+    if epochs < 0 or batch_size < 1:
+        raise ValueError(
+            f"train_bc: need epochs >= 0 and batch_size >= 1, got {epochs}, {batch_size}."
+        )
+    n = obs.shape[0]
+    bs = min(batch_size, n)
+    root = jax.random.key(seed)
+    init_key, shuffle_rng, loss_rng = (jax.random.fold_in(root, i) for i in range(3))
+    policy = FlowPolicy(config, rngs=nnx.Rngs(params=init_key))
+    graphdef, params = nnx.split(policy)
+    opt_state = optax.adam(lr).init(params)
+    obs_d, chunks_d = jnp.asarray(obs), jnp.asarray(chunks)
+
+    history: list[float] = []
+    with Progress(disable=not progress, transient=False) as bar:
+        task = bar.add_task("train/bc", total=epochs)
+        for epoch in range(epochs):
+            params, opt_state, loss = _bc_epoch(
+                graphdef, params, opt_state, obs_d, chunks_d, shuffle_rng, loss_rng, epoch,
+                lr=lr, bs=bs,
+            )
+            history.append(float(loss))
+            bar.update(task, advance=1, description=f"train/bc loss={history[-1]:.4f}")
+    return nnx.merge(graphdef, params), history
+
+
+def _flatten(tree: dict, prefix: tuple = ()) -> dict[tuple, Any]:
+    out = {}
+    for k, v in tree.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, prefix + (str(k),)))
+        else:
+            out[prefix + (str(k),)] = v
+    return out
+
+
+def _params_dict(policy: FlowPolicy) -> dict:
+    """Nested dict (string keys) of numpy arrays from `nnx.state(policy)`."""
+    pure = nnx.to_pure_dict(nnx.state(policy))
+
+    def conv(t):
+        return {str(k): conv(v) for k, v in t.items()} if isinstance(t, dict) else np.asarray(t)
+
+    return conv(pure)
+
+
+def save_policy(path: str | os.PathLike, policy: FlowPolicy, meta: dict | None = None) -> None:
+    """Write config, `meta` and params to ONE flax-msgpack file, atomically (tmp + os.replace)."""
+    path = os.fspath(path)
+    payload = {
+        "format": FORMAT,
+        "version": VERSION,
+        "config": policy.config.to_dict(),
+        "meta": {} if meta is None else dict(meta),
+        "params": _params_dict(policy),
+    }
+    data = flax.serialization.msgpack_serialize(payload)
+    directory = os.path.dirname(os.path.abspath(path))
+    os.makedirs(directory, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=".msgpack")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def load_policy(path: str | os.PathLike) -> tuple[FlowPolicy, dict]:
+    """Inverse of `save_policy`: (policy, meta); clear errors for missing or mismatched files."""
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise FileNotFoundError(
+            f"No flow policy file at {path!r}. Create one with `arli train-base ...` "
+            "(or arli.policies.flow.save_policy)."
+        )
+    with open(path, "rb") as f:
+        raw = f.read()
+    try:
+        payload = flax.serialization.msgpack_restore(raw)
+    except Exception as err:
+        raise ValueError(
+            f"{path!r} is not a flax-msgpack {FORMAT} file ({type(err).__name__}: {err})."
+        ) from err
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        got = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
+        raise ValueError(
+            f"{path!r} has format {got!r}, expected {FORMAT!r}; was it written by save_policy?"
+        )
+    if payload.get("version") != VERSION:
+        raise ValueError(
+            f"{path!r} has {FORMAT} version {payload.get('version')!r}; "
+            f"this arli reads version {VERSION}."
+        )
+    try:
+        config = FlowPolicyConfig.from_dict(dict(payload["config"]))
+    except (KeyError, TypeError, ValueError) as err:
+        raise ValueError(f"{path!r}: bad FlowPolicyConfig in file: {err}") from err
+    policy = nnx.eval_shape(lambda: FlowPolicy(config, rngs=nnx.Rngs(0)))  # abstract, no init cost
+    state = nnx.state(policy)
+    pure_abstract = nnx.to_pure_dict(state)  # nested dict of ShapeDtypeStruct (keys may be ints)
+    key_paths = [kp for kp, _ in jax.tree_util.tree_flatten_with_path(pure_abstract)[0]]
+    want = {
+        tuple(str(k.key) for k in kp): leaf
+        for kp, leaf in jax.tree_util.tree_flatten_with_path(pure_abstract)[0]
+    }
+    got = _flatten(payload.get("params") or {})
+    if set(want) != set(got):
+        missing = sorted("/".join(k) for k in set(want) - set(got))[:5]
+        extra = sorted("/".join(k) for k in set(got) - set(want))[:5]
+        raise ValueError(
+            f"{path!r}: parameters do not match its config: missing {missing}, unexpected {extra}."
+        )
+    bad = [
+        f"{'/'.join(k)}: file {np.shape(got[k])} {np.asarray(got[k]).dtype} vs config "
+        f"{want[k].shape} {want[k].dtype}"
+        for k in sorted(want)
+        if np.shape(got[k]) != want[k].shape or np.asarray(got[k]).dtype != want[k].dtype
+    ]
+    if bad:
+        raise ValueError(f"{path!r}: parameter shapes/dtypes do not match its config: {bad[:5]}.")
+    leaves = [jnp.asarray(got[tuple(str(k.key) for k in kp)]) for kp in key_paths]
+    pure = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(pure_abstract), leaves)
+    nnx.replace_by_pure_dict(state, pure)
+    nnx.update(policy, state)
+    return policy, dict(payload.get("meta") or {})

@@ -1,0 +1,95 @@
+"""Named, typed run configurations (`paper_*`: the paper's tables exactly; `cpu_*`: documented
+CPU budgets that sit beside them; `debug_*`: seconds, for tests). Override any field from the CLI."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+from arli.agents.dsrl import NoiseConfig
+from arli.agents.sac import SACConfig
+from arli.config import ConfigError, Timing
+from arli.rollout.simulate import RTCConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class FinetuneConfig:
+    """One finetuning run (DESIGN.md sections 2, 5, 9, 10)."""
+
+    env: str = "toy"
+    """Task: `toy` or `kinetix/<level>`."""
+    method: str = "arli"
+    """sync | dsrl | dsrl_rtc | arli_actions | arli_state | arli | arli_rtc."""
+    base_policy: str | None = None
+    """Path of a base policy file; None uses the one shipped for `env`."""
+    timing: Timing = Timing()
+    """Chunk length H, execute horizon e, delays d and d_rl (mode is set by the method)."""
+    noise: NoiseConfig = NoiseConfig()
+    """Noise parametrisation of w and the warm-up noise distribution."""
+    rtc: RTCConfig = RTCConfig()
+    """RTC guidance settings, used by the *_rtc methods."""
+    sac: SACConfig = SACConfig()
+    """Noise-space SAC hyperparameters (b_w, critics, UTD, learning rates)."""
+    reward: Literal["dsrl", "sum"] = "dsrl"
+    """Latent-MDP reward: dsrl (-1 per chunk, 0 at success) or the summed env reward."""
+    gamma: float = 0.999
+    """Per-step discount (a chunk transition is discounted by gamma ** steps in the cycle)."""
+    num_envs: int = 1
+    """Environments stepped in parallel per seed (UTD counts gradient steps per transition)."""
+    env_steps: int = 100_000
+    """Environment steps per seed, warm-up included."""
+    warmup_transitions: int = 500
+    """Latent transitions collected with warm-up noise before training."""
+    eval_every: int = 5_000
+    """Environment steps between evaluations."""
+    eval_episodes: int = 50
+    """Rollouts per evaluation (pi_rl's mean noise; the base policy with N(0, I) noise)."""
+    buffer_capacity: int = 1_000_000
+    """Replay capacity in latent transitions."""
+    seeds: tuple[int, ...] = (0,)
+    """Run seeds; all are trained together in one vmapped program."""
+
+    def __post_init__(self):
+        if self.num_envs < 1 or self.eval_episodes < 1 or not self.seeds:
+            raise ConfigError("num_envs and eval_episodes must be >= 1 and seeds non-empty")
+        if self.warmup_transitions > self.buffer_capacity:
+            raise ConfigError("warmup_transitions exceeds buffer_capacity; raise --buffer-capacity")
+        if self.sac.batch_size > self.buffer_capacity:
+            raise ConfigError("sac.batch_size exceeds buffer_capacity")
+
+
+_PAPER_KINETIX_SAC = SACConfig(
+    hidden=256, depth=3, num_critics=10, batch_size=256, utd=20, b_w=1.0,
+    actor_lr=1e-4, critic_lr=3e-4, temp_lr=3e-4, tau=0.005,
+)
+
+PRESETS: dict[str, FinetuneConfig] = {
+    # Paper appendix tables (Kinetix): exact values; a GPU preset (~1 s per transition on 2 CPU cores).
+    "paper_kinetix": FinetuneConfig(
+        env="kinetix/l/mjc_swimmer", timing=Timing(H=8, e=4, d=4, d_rl=1), noise=NoiseConfig("repeated", 1.0),
+        rtc=RTCConfig("exp", 5.0), sac=_PAPER_KINETIX_SAC, gamma=0.999, num_envs=1, env_steps=1_000_000,
+        warmup_transitions=500, eval_every=20_000, eval_episodes=50,
+    ),
+    # The toy task on 2 CPU cores: 2 critics, 2x128 nets, UTD 2, 8 envs per seed.
+    "cpu_toy": FinetuneConfig(
+        env="toy", timing=Timing(H=8, e=4, d=4, d_rl=1), noise=NoiseConfig("repeated", 1.0),
+        rtc=RTCConfig("exp", 5.0),
+        sac=SACConfig(hidden=128, depth=2, num_critics=2, batch_size=256, utd=2, b_w=1.0),
+        gamma=0.99, num_envs=8, env_steps=40_000, warmup_transitions=512, eval_every=4_000,
+        eval_episodes=256, buffer_capacity=100_000, seeds=(0, 1, 2),
+    ),
+    # Seconds: for tests and smoke runs.
+    "debug_toy": FinetuneConfig(
+        env="toy", timing=Timing(H=8, e=4, d=4, d_rl=1),
+        sac=SACConfig(hidden=32, depth=2, num_critics=2, batch_size=32, utd=1),
+        num_envs=2, env_steps=400, warmup_transitions=32, eval_every=160, eval_episodes=8,
+        buffer_capacity=1_000, seeds=(0,),
+    ),
+}
+
+
+def get_preset(name: str) -> FinetuneConfig:
+    """A preset by name, with the list of names on error."""
+    if name not in PRESETS:
+        raise ConfigError(f"unknown preset {name!r}; available: {', '.join(sorted(PRESETS))}")
+    return PRESETS[name]

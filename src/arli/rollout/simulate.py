@@ -1,0 +1,286 @@
+"""The simulated-delay asynchronous rollout for pure-JAX environments (DESIGN.md section 2).
+
+One decision cycle per latent-MDP step, for one environment (callers vmap over environments and
+seeds). A cycle starts at a decision point `S_j + d - d_rl`:
+
+    1. at an episode start, a prologue plays the hold action for `d - d_rl` steps from `s_0`
+       (the first chunk is being computed from `s_0`);
+    2. `pi_rl` sees `s_rl = (s_{S_j}, a_{S_j : S_j+d}, s_{S_j+d-d_rl})` (or an ablation of it) and
+       chooses `w`; the frozen base policy denoises `encode(s_{S_j})` from `w`, RTC-guided towards
+       the committed actions if enabled;
+    3. `cycle_length` steps are executed: committed actions while the chunk is not ready, then the
+       new chunk's positions, exactly as `arli.schedule.source_at` says; the observation at the
+       next inference start `S_{j+1}` is kept for the next backbone call.
+
+The cycle emits its own complete latent transition `(s_rl, w, r, mask, discount, s_rl')`, since
+`s_rl'` is known at the next decision point, which is where the cycle ends. An episode that ends
+mid-cycle freezes the environment for the rest of the cycle and resets at the cycle's end, so every
+episode starts on a cycle boundary; the frozen final observation stands in for `s_rl'` on time-outs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from arli.agents import dsrl, sac
+from arli.config import ConfigError, Timing
+from arli.envs.base import Env, EnvState
+from arli.policies import flow, rtc
+
+RLState = Literal["naive", "actions", "state", "full"]
+ActMode = Literal["policy", "mean", "warmup", "base"]
+
+
+@dataclasses.dataclass(frozen=True)
+class RTCConfig:
+    """Real-time chunking guidance during denoising (DESIGN.md section 4)."""
+
+    schedule: Literal["exp", "linear", "hard"] = "exp"
+    """Prefix-weight schedule (`exp` is the paper's soft masking)."""
+    beta: float = 5.0
+    """Maximum guidance weight (5 Kinetix, 10 Aloha/real)."""
+    end: int | None = None
+    """Where the prefix weights reach 0 (default H - e)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class RolloutSpec:
+    """Everything static about how a method acts in the environment."""
+
+    timing: Timing = Timing()
+    """Chunking and latency (mode sync/async)."""
+    rl_state: RLState = "full"
+    """What pi_rl and the critic see: naive s_{t-d}; actions (+a_{t-d:t}); state (+s_{t-d_rl}); full."""
+    rtc: RTCConfig | None = None
+    """RTC guidance towards the committed actions, or None for plain denoising."""
+    noise: dsrl.NoiseConfig = dsrl.NoiseConfig()
+    """Noise parametrisation of w (repeated or full) and warm-up noise."""
+    reward: Literal["dsrl", "sum"] = "dsrl"
+    """`dsrl`: -1 per chunk, 0 with mask 0 on success; `sum`: summed env reward."""
+    gamma: float = 0.999
+    """Per-step discount; a chunk transition is discounted by gamma ** cycle_length."""
+    b_w: float = 1.0
+    """Noise magnitude bound of pi_rl (warm-up noise is kept inside it)."""
+
+    def __post_init__(self):
+        if self.rtc is not None and self.timing.mode != "async":
+            raise ConfigError("RTC guidance needs timing.mode='async' (nothing is committed past a sync hold)")
+        if self.timing.first_chunk != "hold":
+            raise ConfigError(
+                "the simulated rollout implements first_chunk='hold'; the zero-latency first chunk is "
+                "described by arli.schedule but not simulated yet"
+            )
+        if self.rl_state not in ("naive", "actions", "state", "full"):
+            raise ConfigError(f"rl_state must be naive|actions|state|full, got {self.rl_state!r}")
+
+    def rl_state_dim(self, obs_dim: int, action_dim: int) -> int:
+        """Size of the flat s_rl vector."""
+        n = obs_dim
+        if self.rl_state in ("actions", "full"):
+            n += self.timing.d * action_dim
+        if self.rl_state in ("state", "full"):
+            n += obs_dim
+        return n
+
+    def w_dim(self, action_dim: int) -> int:
+        """Size of pi_rl's output w."""
+        return dsrl.w_dim(self.noise, self.timing.H, action_dim)
+
+
+@struct.dataclass
+class Carry:
+    """Per-environment rollout state between decision points."""
+
+    env_state: EnvState
+    obs: jax.Array  # [O] observation at the decision point (s_0 at an episode start)
+    obs_b: jax.Array  # [O] the backbone's observation s_{S_j}
+    committed: jax.Array  # [H, A] actions committed for steps S_j, S_j+1, ...
+    committed_valid: jax.Array  # [H] bool
+    start: jax.Array  # [] bool: a new episode, the prologue is still to play
+    finished: jax.Array  # [] bool: an ended episode that is not reset (evaluation)
+
+
+Transition = dict  # one latent-MDP transition (DESIGN.md section 2), as the replay buffer stores it:
+# obs [R] s_rl, actions [W] w, rewards [], masks [] (0 at a true terminal), discounts [], next_obs [R]
+
+
+def make_transition(obs, actions, rewards, masks, discounts, next_obs) -> Transition:
+    """A transition dict in the layout `arli.agents.sac.update` reads."""
+    return dict(obs=obs, actions=actions, rewards=rewards, masks=masks, discounts=discounts, next_obs=next_obs)
+
+
+def rl_state(spec: RolloutSpec, obs_b: jax.Array, intermediate: jax.Array, obs_rl: jax.Array) -> jax.Array:
+    """s_rl for the chosen variant: concat of s_{t-d}, flattened a_{t-d:t}, s_{t-d_rl}."""
+    parts = [obs_b]
+    if spec.rl_state in ("actions", "full"):
+        parts.append(intermediate.reshape(-1))
+    if spec.rl_state in ("state", "full"):
+        parts.append(obs_rl)
+    return jnp.concatenate(parts).astype(jnp.float32)
+
+
+def _hold_committed(env: Env, spec: RolloutSpec, env_state: EnvState) -> tuple[jax.Array, jax.Array]:
+    H, d = spec.timing.H, spec.timing.d
+    hold = env.hold_action(env_state)
+    committed = jnp.zeros((H, env.action_dim), jnp.float32).at[:d].set(hold)
+    return committed, jnp.arange(H) < d
+
+
+def init_carry(env: Env, spec: RolloutSpec, key: jax.Array) -> Carry:
+    """A fresh episode about to play its prologue."""
+    env_state, obs = env.reset(key)
+    committed, valid = _hold_committed(env, spec, env_state)
+    f = jnp.asarray(False)
+    return Carry(env_state, obs, obs, committed, valid, jnp.asarray(True), f)
+
+
+def _choose_w(spec, agent, act_mode: ActMode, s_rl, action_dim, key) -> jax.Array:
+    H = spec.timing.H
+    if act_mode == "policy":
+        return sac.sample_actions(agent, s_rl, key)
+    if act_mode == "mean":
+        return sac.sample_actions(agent, s_rl, key, deterministic=True)
+    if act_mode == "warmup":
+        return dsrl.sample_warmup_noise(key, spec.noise, H, action_dim, spec.b_w)
+    if act_mode == "base":
+        return dsrl.sample_base_noise(key, spec.noise, H, action_dim)
+    raise ValueError(f"unknown act_mode {act_mode!r}")
+
+
+def _play(env: Env, env_state, obs, alive, actions, keys):
+    """Step the env through `actions` [n, A] while alive; returns per-step outputs."""
+
+    def body(c, xs):
+        s, o, alive = c
+        a, k = xs
+        s2, o2, r, done, info = env.step(s, a, k)
+        s = jax.tree_util.tree_map(lambda new, old: jnp.where(alive, new, old), s2, s)
+        o = jnp.where(alive, o2, o)
+        out = dict(
+            reward=jnp.where(alive, r, 0.0),
+            success=alive & info["success"],
+            truncated=alive & info["truncated"],
+            done=alive & done,
+            stepped=alive,
+            obs=o,
+        )
+        return (s, o, alive & ~done), out
+
+    (env_state, obs, alive), out = jax.lax.scan(body, (env_state, obs, alive), (actions, keys))
+    return env_state, obs, alive, out
+
+
+def run_cycle(
+    env: Env,
+    spec: RolloutSpec,
+    policy: flow.FlowPolicy,
+    agent: sac.SACAgent | None,
+    act_mode: ActMode,
+    carry: Carry,
+    key: jax.Array,
+    auto_reset: bool = True,
+) -> tuple[Carry, Transition, jax.Array, dict[str, jax.Array]]:
+    """One decision cycle for one environment -> (carry, transition, transition_valid, stats)."""
+    T = spec.timing
+    H, d, e, L, n_pre = T.H, T.d, T.e, T.cycle_length, T.rl_offset
+    A = env.action_dim
+    k_pro, k_w, k_steps, k_reset = jax.random.split(key, 4)
+
+    # 1. prologue: a new episode holds while its first chunk is computed from s_0
+    alive0 = ~carry.finished
+    env_state, obs, alive, pro = _play(
+        env, carry.env_state, carry.obs, alive0 & carry.start,
+        carry.committed[:n_pre], jax.random.split(k_pro, n_pre),
+    )
+    alive = jnp.where(carry.start, alive, alive0)
+    decided = alive  # the decision is taken in a live episode
+
+    # 2. decision: pi_rl chooses w from s_rl; the base policy denoises it
+    intermediate = carry.committed[:d]  # [d, A]
+    s_rl = rl_state(spec, carry.obs_b, intermediate, obs)
+    w = _choose_w(spec, agent, act_mode, s_rl, A, k_w)
+    context = policy.encode(carry.obs_b)
+    guidance = None
+    if spec.rtc is not None:
+        prefix = rtc.prefix_weights(H, d, e, spec.rtc.schedule, spec.rtc.end)
+        weights = prefix * carry.committed_valid
+        guidance = rtc.Guidance(target=carry.committed, weights=weights, beta=spec.rtc.beta)
+    chunk = flow.denoise(policy, context, dsrl.to_chunk_noise(w, spec.noise, H, A), guidance)  # [H, A]
+
+    # 3. execute the cycle: committed actions until the chunk is ready, then the chunk
+    pos = n_pre + jnp.arange(L)  # position relative to S_j
+    offset = 0 if T.mode == "async" else d
+    from_chunk = chunk[jnp.clip(pos - offset, 0, H - 1)]
+    from_committed = carry.committed[jnp.clip(pos, 0, H - 1)]
+    actions = jnp.where((pos < d)[:, None], from_committed, from_chunk)  # [L, A]
+    env_state, obs_end, alive_end, out = _play(env, env_state, obs, alive, actions, jax.random.split(k_steps, L))
+
+    obs_seq = jnp.concatenate([obs[None], out["obs"]], axis=0)  # [L+1, O]
+    obs_b_next = obs_seq[L - n_pre]  # s_{S_{j+1}}
+    if T.mode == "async":
+        committed = jnp.zeros((H, A), jnp.float32).at[: H - e].set(chunk[e:])
+        committed_valid = jnp.arange(H) < H - e
+    else:
+        committed, committed_valid = _hold_committed(env, spec, env_state)
+    s_rl_next = rl_state(spec, obs_b_next, committed[:d], obs_end)
+
+    success = out["success"].any()
+    ended = out["done"].any()
+    truncated = out["truncated"].any()
+    failed_terminal = ended & ~success & ~truncated
+    discount = jnp.float32(spec.gamma**L)
+    if spec.reward == "dsrl":
+        # -1 per chunk; success absorbs at 0; a failure terminal absorbs at -1 forever
+        reward = jnp.where(success, 0.0, jnp.where(failed_terminal, -1.0 / (1.0 - discount), -1.0))
+    else:
+        reward = out["reward"].sum()
+    mask = jnp.where(ended & ~truncated, 0.0, 1.0)
+    transition = make_transition(
+        obs=s_rl, actions=w, rewards=jnp.float32(reward), masks=jnp.float32(mask),
+        discounts=discount, next_obs=s_rl_next,
+    )
+    episode_over = pro["done"].any() | ended
+    stats = dict(
+        env_steps=pro["stepped"].sum() + out["stepped"].sum(),
+        episodes=episode_over,
+        successes=pro["success"].any() | success,
+    )
+
+    # 4. episode end: reset (training) or freeze (evaluation)
+    new_carry = Carry(env_state, obs_end, obs_b_next, committed, committed_valid, jnp.asarray(False), carry.finished)
+    if auto_reset:
+        fresh = init_carry(env, spec, k_reset)
+        new_carry = jax.tree_util.tree_map(lambda a, b: jnp.where(episode_over, a, b), fresh, new_carry)
+    else:
+        new_carry = new_carry.replace(finished=carry.finished | episode_over)
+    return new_carry, transition, decided, stats
+
+
+def evaluate(
+    env: Env,
+    spec: RolloutSpec,
+    policy: flow.FlowPolicy,
+    agent: sac.SACAgent | None,
+    act_mode: ActMode,
+    key: jax.Array,
+    num_episodes: int,
+) -> jax.Array:
+    """Success rate over `num_episodes` fresh episodes (one jitted program; vmappable)."""
+    n_cycles = -(-env.max_steps // spec.timing.cycle_length) + 2
+    k_init, k_run = jax.random.split(key)
+    carries = jax.vmap(lambda k: init_carry(env, spec, k))(jax.random.split(k_init, num_episodes))
+
+    def body(carries, k):
+        keys = jax.random.split(k, num_episodes)
+        carries, _, _, stats = jax.vmap(
+            lambda c, kk: run_cycle(env, spec, policy, agent, act_mode, c, kk, auto_reset=False)
+        )(carries, keys)
+        return carries, stats["successes"]
+
+    _, successes = jax.lax.scan(body, carries, jax.random.split(k_run, n_cycles))
+    return successes.any(axis=0).mean()

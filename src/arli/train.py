@@ -1,0 +1,213 @@
+"""Online finetuning of a frozen flow policy with noise-space SAC under simulated latency.
+
+Pure per-seed functions (`init_state`, `collect`, `train_iteration`) are vmapped over seeds and
+jitted once; the driver `finetune` is the imperative shell: warm-up, training blocks, periodic
+evaluation, metrics JSONL, atomic checkpoints and resume.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from arli import checkpoint, presets
+from arli.agents import sac
+from arli.config import ConfigError
+from arli.data import replay
+from arli.envs import registry
+from arli.envs.base import Env
+from arli.methods import get_method
+from arli.policies import flow
+from arli.rollout import simulate as sim
+
+
+@struct.dataclass
+class TrainState:
+    """Everything a run carries for one seed (a pytree; vmapped over seeds)."""
+
+    agent: sac.SACAgent
+    buffer: replay.ReplayBuffer
+    carries: sim.Carry  # [N] per environment
+    rng: jax.Array
+    env_steps: jax.Array
+    transitions: jax.Array
+    episodes: jax.Array
+    successes: jax.Array
+
+
+def rollout_spec(cfg: presets.FinetuneConfig) -> sim.RolloutSpec:
+    """The static rollout description of a config's method."""
+    m = get_method(cfg.method)
+    timing = dataclasses.replace(cfg.timing, mode=m.mode)
+    return sim.RolloutSpec(
+        timing=timing, rl_state=m.rl_state, rtc=cfg.rtc if m.rtc else None, noise=cfg.noise,
+        reward=cfg.reward, gamma=cfg.gamma, b_w=cfg.sac.b_w,
+    )
+
+
+def init_state(cfg: presets.FinetuneConfig, env: Env, spec: sim.RolloutSpec, seed: jax.Array) -> TrainState:
+    """A fresh agent, empty buffer and fresh episodes, every key derived from `seed`."""
+    root = jax.random.PRNGKey(seed)
+    k_agent, k_env, k_run = (jax.random.fold_in(root, i) for i in range(3))
+    obs_dim = spec.rl_state_dim(env.obs_dim, env.action_dim)
+    w_dim = spec.w_dim(env.action_dim)
+    agent = sac.create(k_agent, cfg.sac, obs_dim, w_dim)
+    example = sim.make_transition(
+        obs=jnp.zeros(obs_dim), actions=jnp.zeros(w_dim), rewards=jnp.float32(0), masks=jnp.float32(0),
+        discounts=jnp.float32(0), next_obs=jnp.zeros(obs_dim),
+    )
+    buffer = replay.create(example, cfg.buffer_capacity)
+    carries = jax.vmap(lambda k: sim.init_carry(env, spec, k))(jax.random.split(k_env, cfg.num_envs))
+    z = jnp.int32(0)
+    return TrainState(agent, buffer, carries, k_run, z, z, z, z)
+
+
+def collect(env: Env, spec: sim.RolloutSpec, policy: flow.FlowPolicy, act_mode: sim.ActMode, ts: TrainState):
+    """One decision cycle in every environment; the transitions go into the buffer."""
+    rng, key = jax.random.split(ts.rng)
+    keys = jax.random.split(key, ts.carries.start.shape[0])
+    carries, trans, valid, stats = jax.vmap(
+        lambda c, k: sim.run_cycle(env, spec, policy, ts.agent, act_mode, c, k)
+    )(ts.carries, keys)
+    buffer = replay.add(ts.buffer, trans, valid)
+    ts = ts.replace(
+        buffer=buffer, carries=carries, rng=rng,
+        env_steps=ts.env_steps + stats["env_steps"].sum(),
+        transitions=ts.transitions + valid.sum(),
+        episodes=ts.episodes + stats["episodes"].sum(),
+        successes=ts.successes + stats["successes"].sum(),
+    )
+    return ts, stats
+
+
+def train_iteration(env, spec, policy, num_updates: int, ts: TrainState):
+    """Collect one cycle with pi_rl, then `num_updates` SAC gradient steps (UTD x envs)."""
+    ts, _ = collect(env, spec, policy, "policy", ts)
+    rng, key = jax.random.split(ts.rng)
+    agent, metrics = sac.update_from_buffer(ts.agent, ts.buffer, key, num_updates)
+    return ts.replace(agent=agent, rng=rng), metrics
+
+
+def _block_fns(env: Env, spec: sim.RolloutSpec, num_updates: int, eval_episodes: int):
+    """Jitted, seed-vmapped programs: warm-up block, training block, evaluation."""
+
+    def warm(policy, ts, n):
+        return jax.lax.scan(lambda t, _: (collect(env, spec, policy, "warmup", t)[0], None), ts, None, n)[0]
+
+    def train(policy, ts, n):
+        return jax.lax.scan(lambda t, _: train_iteration(env, spec, policy, num_updates, t), ts, None, n)
+
+    def evaluate(policy, agent, key, mode):
+        return sim.evaluate(env, spec, policy, agent, mode, key, eval_episodes)
+
+    warm_j = jax.jit(jax.vmap(warm, in_axes=(None, 0, None)), static_argnums=2)
+    train_j = jax.jit(jax.vmap(train, in_axes=(None, 0, None)), static_argnums=2)
+    eval_j = jax.jit(jax.vmap(evaluate, in_axes=(None, 0, 0, None)), static_argnums=3)
+    return warm_j, train_j, eval_j
+
+
+def load_base_policy(cfg: presets.FinetuneConfig, env: Env) -> tuple[flow.FlowPolicy, dict]:
+    """The frozen base policy named by the config, checked against the environment."""
+    path = registry.base_policy_path(cfg.env, cfg.base_policy)
+    policy, meta = flow.load_policy(path)
+    pc = policy.config
+    if (pc.obs_dim, pc.action_dim, pc.H) != (env.obs_dim, env.action_dim, cfg.timing.H):
+        raise ConfigError(
+            f"base policy {path} has obs_dim={pc.obs_dim}, action_dim={pc.action_dim}, H={pc.H} but env "
+            f"{cfg.env!r} has obs_dim={env.obs_dim}, action_dim={env.action_dim} and the config has "
+            f"H={cfg.timing.H}; pass a matching --base-policy or set --timing.H {pc.H}"
+        )
+    return policy, meta
+
+
+def finetune(cfg: presets.FinetuneConfig, run_dir: str | Path, resume: bool = False, progress: bool = True) -> dict:
+    """Run (or resume) a finetuning run; returns the final summary (also in run_dir/summary.json)."""
+    run_dir = Path(run_dir)
+    env = registry.make_env(cfg.env)
+    spec = rollout_spec(cfg)
+    policy, _ = load_base_policy(cfg, env)
+    num_updates = cfg.sac.utd * cfg.num_envs
+    warm_j, train_j, eval_j = _block_fns(env, spec, num_updates, cfg.eval_episodes)
+    seeds = jnp.asarray(cfg.seeds, jnp.int32)
+    eval_key = lambda i: jax.vmap(lambda s: jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(s), 99), i))(seeds)
+
+    ckpt_path, metrics_path = run_dir / "checkpoint.msgpack", run_dir / "metrics.jsonl"
+    template = jax.vmap(lambda s: init_state(cfg, env, spec, s))(seeds)
+    if resume and ckpt_path.exists():
+        ts, meta = checkpoint.load(ckpt_path, template, config=cfg)
+        done_iters = meta["iteration"]
+        history = checkpoint.read_jsonl(metrics_path, max_iteration=done_iters)
+    else:
+        if resume:
+            print(f"no checkpoint in {run_dir}; starting a new run")
+        elif ckpt_path.exists():
+            raise ConfigError(f"{run_dir} already holds a run; pass --resume to continue it or choose another --run-dir")
+        run_dir.mkdir(parents=True, exist_ok=True)
+        checkpoint.write_json(run_dir / "config.json", checkpoint.config_record(cfg))
+        ts, done_iters, history = template, 0, []
+        warm_cycles = math.ceil(cfg.warmup_transitions / cfg.num_envs)
+        ts = warm_j(policy, ts, warm_cycles)
+        base = np.asarray(eval_j(policy, ts.agent, eval_key(0), "base"))
+        history.append(_record(0, ts, {"eval/success": base.tolist(), "eval/base_success": base.tolist()}))
+    checkpoint.write_jsonl(metrics_path, history)
+
+    L = spec.timing.cycle_length
+    total_iters = math.ceil(max(cfg.env_steps - cfg.warmup_transitions * L, 0) / (cfg.num_envs * L))
+    block = max(1, math.ceil(cfg.eval_every / (cfg.num_envs * L)))
+    from rich.progress import Progress
+
+    t0 = time.time()
+    with Progress(disable=not progress, transient=True) as bar:
+        task = bar.add_task(f"{cfg.method} finetune", total=total_iters, completed=done_iters)
+        try:
+            while done_iters < total_iters:
+                n = min(block, total_iters - done_iters)
+                ts, metrics = train_j(policy, ts, n)
+                done_iters += n
+                succ = np.asarray(eval_j(policy, ts.agent, eval_key(done_iters), "mean"))
+                m = {k: np.asarray(v)[:, -1].tolist() for k, v in metrics.items()}
+                m["eval/success"] = succ.tolist()
+                rec = _record(done_iters, ts, m)
+                history.append(rec)
+                checkpoint.append_jsonl(metrics_path, rec)
+                checkpoint.save(ckpt_path, ts, {"iteration": done_iters}, config=cfg)
+                bar.update(task, completed=done_iters, description=f"{cfg.method} eval/success={succ.mean():.2f}")
+        except KeyboardInterrupt:
+            checkpoint.save(ckpt_path, ts, {"iteration": done_iters}, config=cfg)
+            print(f"\ninterrupted: checkpoint saved at iteration {done_iters}; continue with --resume")
+            raise
+    if done_iters == 0 or not ckpt_path.exists():
+        checkpoint.save(ckpt_path, ts, {"iteration": done_iters}, config=cfg)
+    summary = {
+        "method": cfg.method,
+        "seeds": list(cfg.seeds),
+        "env_steps": int(history[-1]["env_steps_mean"]),
+        "final_success": history[-1]["eval/success"],
+        "base_success": history[0]["eval/base_success"],
+        "curve": [[h["env_steps_mean"], float(np.mean(h["eval/success"]))] for h in history],
+        "wall_s": time.time() - t0,
+    }
+    checkpoint.write_json(run_dir / "summary.json", summary)
+    return summary
+
+
+def _record(iteration: int, ts: TrainState, metrics: dict[str, Any]) -> dict[str, Any]:
+    steps = np.asarray(ts.env_steps)
+    rec = {
+        "iteration": iteration,
+        "env_steps": steps.tolist(),
+        "env_steps_mean": float(steps.mean()),
+        "train/transitions": np.asarray(ts.transitions).tolist(),
+        "train/cumulative_episode_success": (np.asarray(ts.successes) / np.maximum(np.asarray(ts.episodes), 1)).tolist(),
+    }
+    rec.update(metrics)
+    return json.loads(json.dumps(rec, default=float))

@@ -1,0 +1,236 @@
+"""Flow-matching chunk policy: sampler, BC, save/load (DESIGN.md §3)."""
+
+import os
+
+import flax.serialization
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from arli.policies import flow, rtc
+
+CFG = flow.FlowPolicyConfig(obs_dim=3, action_dim=2, H=4, hidden=32, depth=2, context_dim=16)
+
+
+def _policy(cfg=CFG, seed=0):
+    return flow.FlowPolicy(cfg, rngs=nnx.Rngs(seed))
+
+
+def _params(policy):
+    return jax.tree_util.tree_leaves(nnx.state(policy))
+
+
+# --- config -------------------------------------------------------------------------------------
+
+
+def test_config_roundtrip_and_validation():
+    assert flow.FlowPolicyConfig.from_dict(CFG.to_dict()) == CFG
+    assert flow.FlowPolicyConfig.from_dict({"obs_dim": 3, "action_dim": 2}).H == 8
+    with pytest.raises(ValueError, match="unknown fields"):
+        flow.FlowPolicyConfig.from_dict({**CFG.to_dict(), "horizon": 3})
+    with pytest.raises(ValueError, match="FlowPolicyConfig.H=0"):
+        flow.FlowPolicyConfig(obs_dim=3, action_dim=2, H=0)
+    with pytest.raises(ValueError, match="activation"):
+        flow.FlowPolicyConfig(obs_dim=3, action_dim=2, activation="swishy")
+
+
+# --- shapes ------------------------------------------------------------------------------------
+
+
+def test_eval_shape_encode_velocity_denoise():
+    pol = _policy()
+    obs = jax.ShapeDtypeStruct((3,), jnp.float32)
+    ctx = jax.ShapeDtypeStruct((16,), jnp.float32)
+    x = jax.ShapeDtypeStruct((4, 2), jnp.float32)
+    assert jax.eval_shape(lambda p, o: p.encode(o), pol, obs).shape == (16,)
+    assert jax.eval_shape(lambda p, c, x: p.velocity(c, x, 0.3), pol, ctx, x).shape == (4, 2)
+    assert jax.eval_shape(flow.denoise, pol, ctx, x).shape == (4, 2)
+    g = rtc.Guidance(target=jnp.zeros((4, 2)), weights=jnp.ones(4), beta=5.0)
+    assert jax.eval_shape(flow.sample, pol, obs, x, g).shape == (4, 2)
+
+
+def test_vmap_and_leading_batch_dims_agree():
+    pol = _policy()
+    obs = jax.random.normal(jax.random.key(0), (5, 3))
+    w = jax.random.normal(jax.random.key(1), (5, 4, 2))
+    vm = jax.jit(jax.vmap(flow.sample, in_axes=(None, 0, 0)))(pol, obs, w)
+    batched = flow.sample(pol, obs, w)
+    single = flow.sample(pol, obs[2], w[2])
+    assert vm.shape == batched.shape == (5, 4, 2)
+    np.testing.assert_allclose(vm, batched, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(vm[2], single, rtol=1e-5, atol=1e-5)
+
+
+# --- Euler sampler against closed-form fields ---------------------------------------------------
+
+Y = jnp.arange(8.0).reshape(4, 2) - 3.0  # [H, A]
+
+
+class ToTarget(flow.FlowPolicy):
+    """v = (Y - x) / (1 - tau): Euler with tau_k = k/K lands exactly on Y after K steps."""
+
+    def velocity(self, context, x, tau):
+        return (Y - x) / (1.0 - tau)
+
+
+class Linear(flow.FlowPolicy):
+    """v = a x: K Euler steps give w (1 + a/K)^K."""
+
+    def velocity(self, context, x, tau):
+        return 0.7 * x
+
+
+class TimeOnly(flow.FlowPolicy):
+    """v = tau: K Euler steps at tau_k = k/K add sum_k k/K^2 = (K-1)/(2K)."""
+
+    def velocity(self, context, x, tau):
+        return jnp.full_like(x, 1.0) * tau
+
+
+@pytest.mark.parametrize("K", [1, 5, 10])
+def test_euler_sampler_closed_form_fields(K):
+    cfg = flow.FlowPolicyConfig(**{**CFG.to_dict(), "num_steps": K})
+    w = jax.random.normal(jax.random.key(2), (4, 2))
+    ctx = jnp.zeros(16)
+    got = jax.jit(flow.denoise)(ToTarget(cfg, rngs=nnx.Rngs(0)), ctx, w)
+    np.testing.assert_allclose(got, Y, rtol=1e-5, atol=1e-5)
+    got = flow.denoise(Linear(cfg, rngs=nnx.Rngs(0)), ctx, w)
+    np.testing.assert_allclose(got, w * (1 + 0.7 / K) ** K, rtol=1e-5)
+    got = flow.denoise(TimeOnly(cfg, rngs=nnx.Rngs(0)), ctx, w)
+    np.testing.assert_allclose(got, w + (K - 1) / (2 * K), rtol=1e-5, atol=1e-6)
+
+
+def test_zero_output_layer_returns_the_noise():
+    pol = _policy()
+    pol.expert.out.kernel[...] = jnp.zeros_like(pol.expert.out.kernel[...])
+    pol.expert.out.bias[...] = jnp.zeros_like(pol.expert.out.bias[...])
+    w = jax.random.normal(jax.random.key(3), (4, 2))
+    np.testing.assert_array_equal(flow.sample(pol, jnp.ones(3), w), w)
+    # and the BC loss is then E|A - w|^2 = mean(A^2) + 1 for w ~ N(0, I)
+    chunk = jnp.full((1024, 4, 2), 0.5)
+    loss = flow.bc_loss(pol, jnp.zeros((1024, 3)), chunk, jax.random.key(4))
+    assert abs(float(loss) - 1.25) < 0.08
+
+
+def test_sample_is_deterministic_in_obs_and_w():
+    pol = _policy()
+    obs, w = jnp.ones(3), jnp.ones((4, 2))
+    a = flow.sample(pol, obs, w)
+    np.testing.assert_array_equal(a, flow.denoise(pol, pol.encode(obs), w))
+    assert not np.allclose(a, flow.sample(pol, obs, -w))
+
+
+# --- BC training --------------------------------------------------------------------------------
+
+
+def _linear_data(n, seed=0):
+    rng = np.random.default_rng(seed)
+    M = 0.5 * np.random.default_rng(99).standard_normal((3, 8)).astype(np.float32)
+    obs = rng.standard_normal((n, 3)).astype(np.float32)
+    return obs, (obs @ M).reshape(n, 4, 2)
+
+
+def test_bc_learns_linear_mapping():
+    cfg = flow.FlowPolicyConfig(obs_dim=3, action_dim=2, H=4, hidden=64, depth=2, context_dim=32)
+    obs, chunks = _linear_data(2048)
+    pol, hist = flow.train_bc(cfg, obs, chunks, seed=0, epochs=40, lr=3e-3, progress=False)
+    assert len(hist) == 40 and hist[-1] < 0.2 * hist[0], hist
+    ot, ct = _linear_data(256, seed=1)
+    ws = jax.random.normal(jax.random.key(1), (256, 4, 2))
+    s = jax.jit(jax.vmap(flow.sample, in_axes=(None, 0, 0)))(pol, ot, ws)
+    assert float(jnp.mean((s - ct) ** 2)) < 0.05 * float(ct.var())
+
+
+def test_bc_keeps_both_modes_of_a_bimodal_dataset():
+    cfg = flow.FlowPolicyConfig(obs_dim=1, action_dim=2, H=4, hidden=64, depth=2, context_dim=16)
+    rng = np.random.default_rng(0)
+    sign = rng.choice([-1.0, 1.0], 2048).astype(np.float32)
+    chunks = np.broadcast_to(sign[:, None, None], (2048, 4, 2))
+    obs = np.zeros((2048, 1))
+    pol, hist = flow.train_bc(cfg, obs, chunks, seed=0, epochs=40, lr=3e-3, progress=False)
+    assert hist[-1] < 0.35 * hist[0], hist  # the floor is the irreducible bimodal variance
+    ws = jax.random.normal(jax.random.key(2), (512, 4, 2))
+    sampler = jax.jit(jax.vmap(flow.sample, in_axes=(None, 0, 0)))
+    s = np.asarray(sampler(pol, np.zeros((512, 1)), ws))
+    to_mode = np.minimum(((s - 1) ** 2).mean((1, 2)), ((s + 1) ** 2).mean((1, 2)))  # per sample
+    assert np.median(to_mode) < 0.05
+    frac_pos = (s.mean((1, 2)) > 0).mean()
+    assert 0.3 < frac_pos < 0.7, frac_pos  # no mode collapse, no averaging to 0
+
+
+def test_train_bc_same_seed_same_params():
+    obs, chunks = _linear_data(300)
+
+    def run(seed):
+        return flow.train_bc(CFG, obs, chunks, seed=seed, epochs=2, batch_size=64, progress=False)
+
+    (a, ha), (b, hb), (c, _) = run(7), run(7), run(8)
+    assert ha == hb
+    for x, y in zip(_params(a), _params(b)):
+        np.testing.assert_array_equal(x, y)
+    assert any(not np.array_equal(x, y) for x, y in zip(_params(a), _params(c)))
+
+
+def test_train_bc_shape_errors():
+    obs, chunks = _linear_data(16)
+    with pytest.raises(ValueError, match=r"chunks has shape \(16, 6, 2\) but FlowPolicyConfig.H=4"):
+        flow.train_bc(CFG, obs, np.zeros((16, 6, 2)), seed=0, epochs=1, progress=False)
+    with pytest.raises(ValueError, match="obs_dim=3"):
+        flow.train_bc(CFG, obs[:, :2], chunks, seed=0, epochs=1, progress=False)
+    with pytest.raises(ValueError, match="same N"):
+        flow.train_bc(CFG, obs[:8], chunks, seed=0, epochs=1, progress=False)
+
+
+# --- save / load ---------------------------------------------------------------------------------
+
+
+def test_save_load_roundtrip_bitwise(tmp_path):
+    pol = _policy(seed=3)
+    path = tmp_path / "sub" / "base.msgpack"
+    flow.save_policy(path, pol, {"epochs": 5, "level": "l/mjc_swimmer"})
+    assert os.listdir(path.parent) == ["base.msgpack"]  # no temp file left behind
+    loaded, meta = flow.load_policy(path)
+    assert meta == {"epochs": 5, "level": "l/mjc_swimmer"}
+    assert loaded.config == pol.config
+    obs = jax.random.normal(jax.random.key(0), (8, 3))
+    w = jax.random.normal(jax.random.key(1), (8, 4, 2))
+    g = rtc.Guidance(target=jnp.ones((4, 2)), weights=rtc.prefix_weights(4, 1, 2), beta=5.0)
+    f = jax.jit(jax.vmap(flow.sample, in_axes=(None, 0, 0, None)))
+    np.testing.assert_array_equal(f(loaded, obs, w, g), f(pol, obs, w, g))
+    for x, y in zip(_params(loaded), _params(pol)):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_load_missing_file(tmp_path):
+    with pytest.raises(FileNotFoundError, match="nope.msgpack.*arli train-base"):
+        flow.load_policy(tmp_path / "nope.msgpack")
+
+
+def test_load_corrupted_or_foreign_or_mismatched(tmp_path):
+    bad = tmp_path / "garbage.msgpack"
+    bad.write_bytes(b"\x00\xffnot msgpack at all" * 3)
+    with pytest.raises(ValueError, match="garbage.msgpack"):
+        flow.load_policy(bad)
+    foreign = tmp_path / "foreign.msgpack"
+    foreign.write_bytes(flax.serialization.msgpack_serialize({"format": "orbax?", "params": {}}))
+    with pytest.raises(ValueError, match="expected 'arli-flow-policy'"):
+        flow.load_policy(foreign)
+    path = tmp_path / "p.msgpack"
+    flow.save_policy(path, _policy())
+    payload = flax.serialization.msgpack_restore(path.read_bytes())
+    payload["config"]["hidden"] = 48  # config no longer matches the stored parameters
+    path.write_bytes(flax.serialization.msgpack_serialize(payload))
+    with pytest.raises(ValueError, match="shapes"):
+        flow.load_policy(path)
+    payload["config"]["hidden"] = 32
+    payload["config"]["depth"] = 3
+    path.write_bytes(flax.serialization.msgpack_serialize(payload))
+    with pytest.raises(ValueError, match="missing"):
+        flow.load_policy(path)
+    payload["config"]["depth"] = 2
+    payload["version"] = 99
+    path.write_bytes(flax.serialization.msgpack_serialize(payload))
+    with pytest.raises(ValueError, match="version"):
+        flow.load_policy(path)
