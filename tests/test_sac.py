@@ -115,16 +115,17 @@ def _np_critic(agent, obs, act):
 
 
 def test_critic_forward_and_loss_against_numpy():
-    # A zero-initialised actor with log-std clipped to ~-19 makes a' = b_w tanh(~0) ~ 0 exactly.
-    cfg = dataclasses.replace(SMALL, actor_zero_last=True, log_std_min=-20.0, log_std_max=-19.0)
+    # With log-std clipped to ~-19 the sampled a' equals b_w tanh(mean(s')) up to ~1e-8.
+    cfg = dataclasses.replace(SMALL, log_std_min=-20.0, log_std_max=-19.0)
     agent = sac.create(jax.random.key(0), cfg, OBS, ACT)
     batch = _batch(jax.random.key(1))
     np_b = {k: np.asarray(v, np.float64) for k, v in batch.items()}
+    next_a = np.asarray(sac.sample_actions(agent, batch["next_obs"], jax.random.key(0), deterministic=True))
 
     qs = np.asarray(agent.critic(batch["obs"], batch["actions"]))
     np.testing.assert_allclose(qs, _np_critic(agent, np_b["obs"], np_b["actions"]), rtol=1e-4, atol=1e-5)
 
-    next_q = _np_critic(agent, np_b["next_obs"], np.zeros((B, ACT))).mean(0)
+    next_q = _np_critic(agent, np_b["next_obs"], next_a).mean(0)
     target = np_b["rewards"] + np_b["discounts"] * np_b["masks"] * next_q
     loss = np.mean((_np_critic(agent, np_b["obs"], np_b["actions"]) - target) ** 2)
     _, metrics = sac.update(agent, batch, jax.random.key(2))
@@ -212,26 +213,23 @@ def test_min_subset_and_entropy_backup_trace():
     assert m["critic/loss"].shape == ()
 
 
-def test_update_many_matches_loop_and_buffer_variant():
+def test_update_from_buffer_matches_loop_and_is_deterministic():
     agent = sac.create(jax.random.key(0), SMALL, OBS, ACT)
-    n = 3
-    batches = jax.vmap(_batch)(jax.random.split(jax.random.key(1), n))
-    key = jax.random.key(2)
-    scanned, ms = sac.update_many(agent, batches, key)
-    looped = agent
-    for i, k in enumerate(jax.random.split(key, n)):
-        looped, m = sac.update(looped, jax.tree_util.tree_map(lambda x: x[i], batches), k)
-        np.testing.assert_allclose(ms["critic/loss"][i], m["critic/loss"], rtol=1e-4)
-    for x, y in zip(_leaves(scanned), _leaves(looped)):
-        np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-6)
-
     example = jax.tree_util.tree_map(lambda x: x[0], _batch(jax.random.key(0)))
     buf = replay.add(replay.create(example, 64), _batch(jax.random.key(3), b=40))
-    out1, mean1 = sac.update_from_buffer(agent, buf, jax.random.key(4), num_steps=3)
-    out2, mean2 = sac.update_from_buffer(agent, buf, jax.random.key(4), num_steps=3)
-    assert all(v.shape == () for v in mean1.values())
-    for x, y in zip(_leaves(out1), _leaves(out2)):
-        np.testing.assert_array_equal(x, y)
+    n, key = 3, jax.random.key(4)
+    scanned, mean_metrics = sac.update_from_buffer(agent, buf, key, num_steps=n)
+    again, _ = sac.update_from_buffer(agent, buf, key, num_steps=n)
+    looped, losses = agent, []
+    for k in jax.random.split(key, n):
+        sample_key, update_key = jax.random.split(k)
+        looped, m = sac.update(looped, replay.sample(buf, sample_key, SMALL.batch_size), update_key)
+        losses.append(float(m["critic/loss"]))
+    assert all(v.shape == () for v in mean_metrics.values())
+    np.testing.assert_allclose(mean_metrics["critic/loss"], np.mean(losses), rtol=1e-4)
+    for x, y, z in zip(_leaves(scanned), _leaves(looped), _leaves(again)):
+        np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-6)
+        np.testing.assert_array_equal(x, z)
 
 
 # ---------------------------------------------------------------- learning (tier 2)
@@ -262,7 +260,7 @@ def test_learns_continuous_bandit():
         return float(jnp.mean(jnp.sum(jnp.square(a - f(test_obs)), -1)))
 
     untrained = err(agent)
-    agent, metrics = sac.update_from_buffer(agent, buf, jax.random.key(2), num_steps=1500)
+    agent, metrics = sac.update_from_buffer(agent, buf, jax.random.key(2), num_steps=1200)
     trained = err(agent)
     assert untrained > 0.1, untrained
     assert trained < 0.03, (trained, untrained, {k: float(v) for k, v in metrics.items()})

@@ -76,7 +76,7 @@ PRESETS: dict[str, FinetuneConfig] = {
         rtc=RTCConfig("exp", 5.0),
         sac=SACConfig(hidden=128, depth=2, num_critics=2, batch_size=256, utd=2, b_w=1.0),
         gamma=0.99, num_envs=8, env_steps=40_000, warmup_transitions=512, eval_every=4_000,
-        eval_episodes=256, buffer_capacity=100_000, seeds=(0, 1, 2),
+        eval_episodes=256, buffer_capacity=20_000, seeds=(0, 1, 2),
     ),
     # Seconds: for tests and smoke runs.
     "debug_toy": FinetuneConfig(
@@ -93,3 +93,27 @@ def get_preset(name: str) -> FinetuneConfig:
     if name not in PRESETS:
         raise ConfigError(f"unknown preset {name!r}; available: {', '.join(sorted(PRESETS))}")
     return PRESETS[name]
+
+
+def config_from_dict(d: dict) -> FinetuneConfig:
+    """Rebuild a saved config; unknown fields are dropped with a warning, missing ones take defaults."""
+    import warnings
+
+    from arli.agents.dsrl import NoiseConfig as _Noise
+
+    nested = {"timing": Timing, "noise": _Noise, "rtc": RTCConfig, "sac": SACConfig}
+
+    def build(cls, values: dict):
+        names = {f.name for f in dataclasses.fields(cls)}
+        extra = sorted(set(values) - names)
+        if extra:
+            warnings.warn(f"saved {cls.__name__} has fields this version does not know ({', '.join(extra)}); ignoring them")
+        kwargs = {k: v for k, v in values.items() if k in names}
+        for k, sub in nested.items():
+            if cls is FinetuneConfig and isinstance(kwargs.get(k), dict):
+                kwargs[k] = build(sub, kwargs[k])
+        if cls is FinetuneConfig and "seeds" in kwargs:
+            kwargs["seeds"] = tuple(kwargs["seeds"])
+        return cls(**kwargs)
+
+    return build(FinetuneConfig, d)

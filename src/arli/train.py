@@ -211,3 +211,27 @@ def _record(iteration: int, ts: TrainState, metrics: dict[str, Any]) -> dict[str
     }
     rec.update(metrics)
     return json.loads(json.dumps(rec, default=float))
+
+
+def evaluate_run(run_dir: str | Path, episodes: int) -> dict:
+    """Evaluate a saved run's pi_rl (mean noise) and its base policy on `episodes` fresh episodes per seed."""
+    run_dir = Path(run_dir)
+    cfg_path = run_dir / "config.json"
+    if not cfg_path.exists():
+        raise FileNotFoundError(f"{run_dir} has no config.json; is it a finetuning run directory?")
+    cfg = presets.config_from_dict(json.loads(cfg_path.read_text())["config"])
+    env = registry.make_env(cfg.env)
+    spec = rollout_spec(cfg)
+    policy, _ = load_base_policy(cfg, env)
+    seeds = jnp.asarray(cfg.seeds, jnp.int32)
+    template = jax.vmap(lambda s: init_state(cfg, env, spec, s))(seeds)
+    ts, meta = checkpoint.load(run_dir / "checkpoint.msgpack", template, config=cfg)
+    _, _, eval_j = _block_fns(env, spec, 1, episodes)
+    keys = jax.vmap(lambda s: jax.random.fold_in(jax.random.PRNGKey(s), 12345))(seeds)
+    trained = np.asarray(eval_j(policy, ts.agent, keys, "mean"))
+    base = np.asarray(eval_j(policy, ts.agent, keys, "base"))
+    return {
+        "run_dir": str(run_dir), "method": cfg.method, "iteration": meta["iteration"], "episodes": episodes,
+        "env_steps": np.asarray(ts.env_steps).tolist(), "eval/success": trained.tolist(),
+        "eval/base_success": base.tolist(),
+    }

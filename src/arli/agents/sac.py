@@ -166,21 +166,35 @@ def _optimizers(config: SACConfig) -> tuple[optax.GradientTransformation, ...]:
     return optax.adam(config.actor_lr), optax.adam(config.critic_lr), optax.adam(config.temp_lr)
 
 
+_ARCH_FIELDS = ("hidden", "depth", "num_critics", "critic_layer_norm", "actor_zero_last")
+
+
+@functools.partial(jax.jit, static_argnames=("arch", "obs_dim", "act_dim"))
+def _init_networks(key: jax.Array, arch: SACConfig, obs_dim: int, act_dim: int) -> tuple[Any, ...]:
+    # Keyed on the architecture fields only: configs that differ in lrs, b_w, ... share one compile.
+    actor_key, critic_key = jax.random.split(key)
+    actor = Actor(obs_dim, act_dim, arch, rngs=nnx.Rngs(actor_key))
+    critic = CriticEnsemble(obs_dim, act_dim, arch, rngs=nnx.Rngs(critic_key))
+    target_critic = nnx.merge(*nnx.split(critic))
+    adam = optax.adam(1.0)  # Adam's state does not depend on the learning rate.
+    return actor, critic, target_critic, adam.init(nnx.state(actor)), adam.init(nnx.state(critic))
+
+
 def create(key: jax.Array, config: SACConfig, obs_dim: int, act_dim: int) -> SACAgent:
     """Build a fresh agent: actor, critic ensemble, target = copy, log_alpha = log(init_temp)."""
-    actor_key, critic_key = jax.random.split(key)
-    actor = Actor(obs_dim, act_dim, config, rngs=nnx.Rngs(actor_key))
-    critic = CriticEnsemble(obs_dim, act_dim, config, rngs=nnx.Rngs(critic_key))
-    target_critic = nnx.merge(*nnx.split(critic))
+    arch = SACConfig(**{f: getattr(config, f) for f in _ARCH_FIELDS})
+    actor, critic, target_critic, actor_opt_state, critic_opt_state = _init_networks(
+        key, arch, obs_dim, act_dim
+    )
     log_alpha = jnp.asarray(math.log(config.init_temperature), jnp.float32)
-    actor_tx, critic_tx, temp_tx = _optimizers(config)
+    _, _, temp_tx = _optimizers(config)
     return SACAgent(
         actor=actor,
         critic=critic,
         target_critic=target_critic,
         log_alpha=log_alpha,
-        actor_opt_state=actor_tx.init(nnx.state(actor)),
-        critic_opt_state=critic_tx.init(nnx.state(critic)),
+        actor_opt_state=actor_opt_state,
+        critic_opt_state=critic_opt_state,
         temp_opt_state=temp_tx.init(log_alpha),
         config=config,
         obs_dim=obs_dim,
@@ -337,22 +351,14 @@ def update(agent: SACAgent, batch: Batch, key: jax.Array) -> tuple[SACAgent, dic
     return new_agent, metrics
 
 
-@jax.jit
-def update_many(agent: SACAgent, batches: Batch, key: jax.Array) -> tuple[SACAgent, dict[str, jax.Array]]:
-    """`update` over stacked batches (leaves `[n, b, ...]`) in one scan; metrics `[n]` per step."""
-    n = jax.tree_util.tree_leaves(batches)[0].shape[0]
-
-    def body(agent: SACAgent, xs: tuple[Batch, jax.Array]) -> tuple[SACAgent, dict[str, jax.Array]]:
-        return update(agent, *xs)
-
-    return jax.lax.scan(body, agent, (batches, jax.random.split(key, n)))
-
-
 @functools.partial(jax.jit, static_argnames="num_steps")
 def update_from_buffer(
     agent: SACAgent, buffer: replay.ReplayBuffer, key: jax.Array, num_steps: int
 ) -> tuple[SACAgent, dict[str, jax.Array]]:
-    """`num_steps` updates in one scan, each on a fresh `config.batch_size` sample; mean metrics."""
+    """`num_steps` updates in one scan, each on a fresh `config.batch_size` sample; mean metrics.
+
+    Step `i` uses `sample_key, update_key = split(split(key, num_steps)[i])`.
+    """
 
     def body(agent: SACAgent, step_key: jax.Array) -> tuple[SACAgent, dict[str, jax.Array]]:
         sample_key, update_key = jax.random.split(step_key)

@@ -3,11 +3,13 @@
 The buffer is an immutable pytree: `add` and `sample` are pure functions that return new values,
 so they compose with `jax.jit`, `jax.lax.scan` and `jax.vmap` (several seeds, one buffer each).
 Sampling always takes an explicit key (the DSRL reference sampled its buffer unseeded; DESIGN §5).
-Capacity is static: it is the leading dimension of every array in `data`.
+Capacity is static: it is the leading dimension of every array in `data`. `add` and `sample` are
+jitted (cheap to call from host loops); they inline when used inside a larger jitted function.
 """
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import jax
@@ -50,6 +52,7 @@ def create(example: PyTree, capacity: int) -> ReplayBuffer:
     return ReplayBuffer(data=data, size=jnp.int32(0), ptr=jnp.int32(0))
 
 
+@jax.jit
 def add(buffer: ReplayBuffer, batch: PyTree, valid: jax.Array | None = None) -> ReplayBuffer:
     """Insert the `valid` rows of `batch` (leading `[n]`, static n) in order, wrapping around.
 
@@ -90,6 +93,7 @@ def _check_row_shape(src: jax.Array, dst: jax.Array) -> None:
         raise ValueError(f"batch row shape {src.shape[1:]} != buffer row shape {dst.shape[1:]}")
 
 
+@functools.partial(jax.jit, static_argnames="batch_size")
 def sample(buffer: ReplayBuffer, key: jax.Array, batch_size: int) -> PyTree:
     """Uniform sample with replacement over the filled rows: pytree of `[batch_size, ...]`.
 

@@ -5,7 +5,7 @@ A ball falls from the top of a 1-D world in `fall_steps` steps; a paddle (veloci
 Wind gusts re-draw the ball's horizontal velocity at random steps, so events that happen while a
 chunk is being computed change which chunk is right; the paddle moves while inference runs, so the
 committed (intermediate) actions decide where the paddle is when the new chunk starts. Success:
-|paddle - ball| < `catch_radius` at landing. Observation `[paddle_x, ball_x, ball_y, ball_vx/gust]`.
+|paddle - ball| < `catch_radius` at landing; a miss is a terminal failure. Observation `[paddle_x, ball_x, ball_y, ball_vx/gust]`.
 
 `expert_action` is a scripted demonstrator (aims at the landing point predicted from the current
 wind, with Gaussian demonstration noise); a BC flow policy trained on its chunks succeeds only
@@ -80,7 +80,7 @@ class ToyEnv:
         landed = t >= self.fall_steps
         success = landed & (jnp.abs(paddle - x) < self.catch_radius)
         reward = success.astype(jnp.float32)
-        info = {"success": success, "truncated": landed & ~success}
+        info = {"success": success, "truncated": jnp.zeros((), bool)}  # landing ends the task
         return s, self._obs(s), reward, landed, info
 
     def hold_action(self, s: ToyState) -> jax.Array:

@@ -212,21 +212,25 @@ def run_cycle(
         guidance = rtc.Guidance(target=carry.committed, weights=weights, beta=spec.rtc.beta)
     chunk = flow.denoise(policy, context, dsrl.to_chunk_noise(w, spec.noise, H, A), guidance)  # [H, A]
 
-    # 3. execute the cycle: committed actions until the chunk is ready, then the chunk
-    pos = n_pre + jnp.arange(L)  # position relative to S_j
-    offset = 0 if T.mode == "async" else d
-    from_chunk = chunk[jnp.clip(pos - offset, 0, H - 1)]
-    from_committed = carry.committed[jnp.clip(pos, 0, H - 1)]
-    actions = jnp.where((pos < d)[:, None], from_committed, from_chunk)  # [L, A]
-    env_state, obs_end, alive_end, out = _play(env, env_state, obs, alive, actions, jax.random.split(k_steps, L))
-
-    obs_seq = jnp.concatenate([obs[None], out["obs"]], axis=0)  # [L+1, O]
-    obs_b_next = obs_seq[L - n_pre]  # s_{S_{j+1}}
+    # what is committed for the next cycle's steps S_{j+1}, S_{j+1}+1, ... (absolute time)
     if T.mode == "async":
         committed = jnp.zeros((H, A), jnp.float32).at[: H - e].set(chunk[e:])
         committed_valid = jnp.arange(H) < H - e
     else:
         committed, committed_valid = _hold_committed(env, spec, env_state)
+
+    # 3. execute the cycle, step S_j + pos for pos in [n_pre, n_pre + L): committed actions until
+    #    the chunk is ready (pos < d), then the chunk, then (pos >= L) the next cycle's commitments
+    pos = n_pre + jnp.arange(L)
+    offset = 0 if T.mode == "async" else d
+    from_committed = carry.committed[jnp.clip(pos, 0, H - 1)]
+    from_chunk = chunk[jnp.clip(pos - offset, 0, H - 1)]
+    from_next = committed[jnp.clip(pos - L, 0, H - 1)]
+    actions = jnp.where((pos < d)[:, None], from_committed, jnp.where((pos < L)[:, None], from_chunk, from_next))
+    env_state, obs_end, alive_end, out = _play(env, env_state, obs, alive, actions, jax.random.split(k_steps, L))
+
+    obs_seq = jnp.concatenate([obs[None], out["obs"]], axis=0)  # [L+1, O]
+    obs_b_next = obs_seq[L - n_pre]  # s_{S_{j+1}}
     s_rl_next = rl_state(spec, obs_b_next, committed[:d], obs_end)
 
     success = out["success"].any()

@@ -1,0 +1,192 @@
+"""`arli` command line: train-base, finetune, eval, plot, compare, demo (tyro)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import tyro
+
+from arli.config import ConfigError
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainBase:
+    """Train a base flow policy by behaviour cloning on expert demonstrations."""
+
+    env: str = "toy"
+    """Task (`toy`; Kinetix levels: see `arli pretrain`)."""
+    out: str = "runs/base/toy.msgpack"
+    """Where to write the policy file."""
+    seed: int = 0
+    """Seed of demonstrations, initialisation and shuffling."""
+    epochs: int = 20
+    """BC epochs."""
+    num_envs: int = 256
+    """Parallel demonstration episodes."""
+    episodes: int = 8
+    """Demonstration episodes per environment."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Finetune:
+    """Finetune a frozen base policy online with noise-space SAC under simulated latency."""
+
+    preset: str = "cpu_toy"
+    """Named preset (paper_kinetix, cpu_toy, debug_toy); fields below override it."""
+    run_dir: str | None = None
+    """Run directory (default runs/<preset>/<method>)."""
+    resume: bool = False
+    """Continue the run in run_dir from its last checkpoint (replay buffer included)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Eval:
+    """Evaluate a run's trained pi_rl (mean noise) and the base policy on fresh episodes."""
+
+    run_dir: str
+    """A finetuning run directory."""
+    episodes: int = 256
+    """Evaluation episodes per seed."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Plot:
+    """Plot success curves of run directories (metrics.jsonl) into one figure."""
+
+    run_dirs: tuple[str, ...]
+    """Run directories to plot."""
+    out: str = "runs/plot.png"
+    """Output PNG."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Compare:
+    """Finetune several methods on one preset and print/write a comparison."""
+
+    preset: str = "cpu_toy"
+    """Named preset; fields below override it."""
+    methods: tuple[str, ...] = ("dsrl", "arli")
+    """Methods to compare."""
+    out_dir: str = "runs/compare"
+    """Where runs, summary.json and summary.png go."""
+    delays: bool = False
+    """Also measure the base policy's success at d = 0..e."""
+
+
+def _preset_cli(preset_default: str, args: list[str]):
+    """Two-pass parse: find --preset, then let tyro override that preset's fields."""
+    from arli import presets
+
+    preset = preset_default
+    for i, a in enumerate(args):
+        if a == "--preset" and i + 1 < len(args):
+            preset = args[i + 1]
+        elif a.startswith("--preset="):
+            preset = a.split("=", 1)[1]
+    return presets.get_preset(preset)
+
+
+def _finetune(args: list[str]) -> None:
+    from arli import train
+
+    base = _preset_cli("cpu_toy", args)
+
+    @dataclasses.dataclass(frozen=True)
+    class Args(Finetune):
+        config: Annotated[type(base), tyro.conf.arg(name="")] = base
+
+    a = tyro.cli(Args, args=args, prog="arli finetune", description=Finetune.__doc__)
+    run_dir = a.run_dir or f"runs/{a.preset}/{a.config.method}"
+    s = train.finetune(a.config, run_dir, resume=a.resume)
+    print(json.dumps({k: s[k] for k in ("method", "env_steps", "base_success", "final_success")}))
+    print(f"run directory: {run_dir}")
+
+
+def _compare(args: list[str]) -> None:
+    from arli.experiments import compare
+
+    base = _preset_cli("cpu_toy", args)
+
+    @dataclasses.dataclass(frozen=True)
+    class Args(Compare):
+        config: Annotated[type(base), tyro.conf.arg(name="")] = base
+
+    a = tyro.cli(Args, args=args, prog="arli compare", description=Compare.__doc__)
+    out = Path(a.out_dir)
+    results = compare.run_methods(a.config, a.methods, out)
+    by_delay = compare.base_success_by_delay(a.config, range(a.config.timing.e + 1), 1024) if a.delays else None
+    summary = compare.summarise(a.config.env, a.config, results, by_delay)
+    compare.write_summary(summary, out, a.config.env)
+    print(compare.table(summary))
+    print(f"wrote {out / 'summary.json'} and {out / 'summary.png'}")
+
+
+def _train_base(a: TrainBase) -> None:
+    from arli.policies import flow
+
+    if a.env != "toy":
+        raise ConfigError(f"train-base builds the toy base policy; for {a.env!r} use `arli pretrain {a.env}`")
+    from arli.pretrain.toy import train_toy_base
+
+    policy, meta = train_toy_base(seed=a.seed, num_envs=a.num_envs, episodes=a.episodes, epochs=a.epochs)
+    flow.save_policy(a.out, policy, meta)
+    print(f"wrote {a.out}: {meta['demo_samples']} BC samples, final BC loss {meta['bc_loss'][-1]:.4f}")
+
+
+def _eval(a: Eval) -> None:
+    from arli import train
+
+    print(json.dumps(train.evaluate_run(a.run_dir, a.episodes), indent=2))
+
+
+def _plot(a: Plot) -> None:
+    from arli.experiments import plots
+
+    plots.plot_runs([Path(d) for d in a.run_dirs], Path(a.out))
+    print(f"wrote {a.out}")
+
+
+COMMANDS = {
+    "train-base": (TrainBase, _train_base),
+    "finetune": (Finetune, None),
+    "compare": (Compare, None),
+    "eval": (Eval, _eval),
+    "plot": (Plot, _plot),
+}
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Entry point of the `arli` console script."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help") or argv[0] not in COMMANDS:
+        names = ", ".join(COMMANDS)
+        msg = f"usage: arli {{{names}}} [--help]"
+        if argv and argv[0] not in ("-h", "--help"):
+            print(f"unknown command {argv[0]!r}\n{msg}", file=sys.stderr)
+            sys.exit(2)
+        print(msg)
+        for name, (cls, _) in COMMANDS.items():
+            print(f"  {name:<12} {cls.__doc__}")
+        return
+    name, rest = argv[0], argv[1:]
+    try:
+        if name == "finetune":
+            _finetune(rest)
+        elif name == "compare":
+            _compare(rest)
+        else:
+            cls, fn = COMMANDS[name]
+            fn(tyro.cli(cls, args=rest, prog=f"arli {name}", description=cls.__doc__))
+    except (ConfigError, FileNotFoundError, ValueError) as err:
+        print(f"arli {name}: error: {err}", file=sys.stderr)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        sys.exit(130)
+
+
+if __name__ == "__main__":
+    main()

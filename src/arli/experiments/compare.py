@@ -1,0 +1,130 @@
+"""Run several methods on one task and compare them (tables, summary JSON, plots)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import platform
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from arli import checkpoint, presets, train
+from arli.config import Timing
+from arli.envs import registry
+from arli.rollout import simulate as sim
+
+
+def machine() -> str:
+    """A short description of the machine a result came from."""
+    import os
+
+    return f"{platform.machine()} {os.cpu_count()} cores, {platform.system()}, jax {jax.__version__} on {jax.default_backend()}"
+
+
+def stderr(x) -> float:
+    x = np.asarray(x, float)
+    return float(x.std(ddof=1) / np.sqrt(len(x))) if len(x) > 1 else 0.0
+
+
+def base_success_by_delay(cfg: presets.FinetuneConfig, delays, num_episodes: int, seed: int = 0) -> dict:
+    """The base policy's success at each d (asynchronous naive, RTC, and synchronous execution)."""
+    env = registry.make_env(cfg.env)
+    policy, _ = train.load_base_policy(cfg, env)
+    out: dict[str, dict[str, float]] = {}
+    for d in delays:
+        row = {}
+        d_rl = min(cfg.timing.d_rl, d)
+        for name, mode, rtc in [("async", "async", None), ("rtc", "async", cfg.rtc), ("sync", "sync", None)]:
+            timing = dataclasses.replace(cfg.timing, d=d, d_rl=d_rl, mode=mode)
+            spec = sim.RolloutSpec(timing=timing, rl_state="naive", rtc=rtc, noise=cfg.noise, b_w=cfg.sac.b_w)
+            f = jax.jit(lambda p, k, spec=spec: sim.evaluate(env, spec, p, None, "base", k, num_episodes))
+            row[name] = float(f(policy, jax.random.fold_in(jax.random.PRNGKey(seed), d)))
+        out[str(d)] = row
+    return out
+
+
+def run_methods(cfg: presets.FinetuneConfig, methods, out_dir: Path, resume: bool = True, progress: bool = True):
+    """Finetune every method (all seeds batched) under `out_dir/<method>`; returns their summaries."""
+    results = {}
+    for m in methods:
+        c = dataclasses.replace(cfg, method=m)
+        results[m] = train.finetune(c, out_dir / m, resume=resume, progress=progress)
+        f = results[m]["final_success"]
+        print(f"  {m:<13} final success {np.mean(f):.3f} ± {stderr(f):.3f}  (base {np.mean(results[m]['base_success']):.3f})", flush=True)
+    return results
+
+
+def summarise(benchmark: str, cfg: presets.FinetuneConfig, results: dict, base_by_delay: dict | None) -> dict:
+    """The benchmark summary record (schema of results/<benchmark>/summary.json)."""
+    methods = {}
+    for m, r in results.items():
+        methods[m] = {
+            "final_success_mean": float(np.mean(r["final_success"])),
+            "final_success_stderr": stderr(r["final_success"]),
+            "final_success_per_seed": [float(x) for x in r["final_success"]],
+            "base_success": float(np.mean(r["base_success"])),
+            "curve": r["curve"],
+        }
+    return {
+        "benchmark": benchmark,
+        "command": " ".join(["arli" if i == 0 else a for i, a in enumerate(sys.argv)]),
+        "machine": machine(),
+        "seeds": list(cfg.seeds),
+        "env_steps": cfg.env_steps,
+        "d": cfg.timing.d,
+        "d_rl": cfg.timing.d_rl,
+        "config": json.loads(json.dumps(dataclasses.asdict(dataclasses.replace(cfg, method="*")))),
+        "methods": methods,
+        "base_success_by_delay": base_by_delay,
+    }
+
+
+def table(summary: dict) -> str:
+    """A plain-text comparison table."""
+    lines = [f"{'method':<14}{'base':>8}{'final success':>20}", "-" * 42]
+    for m, r in summary["methods"].items():
+        lines.append(f"{m:<14}{r['base_success']:>8.3f}{r['final_success_mean']:>12.3f} ± {r['final_success_stderr']:.3f}")
+    return "\n".join(lines)
+
+
+def plot(summary: dict, path: Path, title: str) -> None:
+    """Success vs environment steps per method (mean over seeds), and base success vs delay."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    has_delay = bool(summary.get("base_success_by_delay"))
+    fig, axes = plt.subplots(1, 2 if has_delay else 1, figsize=(11 if has_delay else 6, 4), squeeze=False)
+    ax = axes[0, 0]
+    for m, r in summary["methods"].items():
+        c = np.asarray(r["curve"], float)
+        ax.plot(c[:, 0], c[:, 1], label=m, lw=2 if m.startswith("arli") else 1.3)
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("success rate")
+    ax.set_title(f"{title}: d={summary['d']}, d_rl={summary['d_rl']}, {len(summary['seeds'])} seeds")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    if has_delay:
+        ax = axes[0, 1]
+        delays = sorted(summary["base_success_by_delay"], key=int)
+        for k in ("async", "rtc", "sync"):
+            ax.plot([int(d) for d in delays], [summary["base_success_by_delay"][d][k] for d in delays], "o-", label=k)
+        ax.set_xlabel("inference delay d (steps)")
+        ax.set_ylabel("base policy success")
+        ax.set_title("base policy under delay")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def write_summary(summary: dict, out_dir: Path, title: str) -> None:
+    """summary.json and summary.png under out_dir (atomic JSON)."""
+    checkpoint.write_json(out_dir / "summary.json", summary)
+    plot(summary, out_dir / "summary.png", title)

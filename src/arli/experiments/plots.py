@@ -1,0 +1,37 @@
+"""Plots of finetuning runs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from arli import checkpoint
+
+
+def plot_runs(run_dirs: list[Path], out: Path) -> None:
+    """Mean eval success vs environment steps for each run directory (one line each, ± stderr band)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for d in run_dirs:
+        recs = checkpoint.read_jsonl(d / "metrics.jsonl")
+        if not recs:
+            raise FileNotFoundError(f"{d} has no metrics.jsonl records to plot")
+        x = np.array([r["env_steps_mean"] for r in recs])
+        y = np.array([r["eval/success"] for r in recs], float)  # [points, seeds]
+        m = y.mean(1)
+        se = y.std(1, ddof=1) / np.sqrt(y.shape[1]) if y.shape[1] > 1 else np.zeros_like(m)
+        ax.plot(x, m, label=d.name)
+        ax.fill_between(x, m - se, m + se, alpha=0.2)
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("success rate")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)

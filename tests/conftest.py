@@ -1,0 +1,58 @@
+"""Shared test fixtures: tiny deterministic environments and policies."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import pytest
+from flax import nnx, struct
+
+from arli.policies import flow
+
+
+@struct.dataclass
+class TraceState:
+    t: jax.Array
+    log: jax.Array  # [max_steps, A] executed actions
+
+
+@dataclasses.dataclass(frozen=True)
+class TraceEnv:
+    """obs = [t]; records every executed action; succeeds at `success_step` (if >= 0)."""
+
+    max_steps: int = 20
+    action_dim: int = 2
+    success_step: int = -1
+    obs_dim: int = 1
+
+    def reset(self, key):
+        s = TraceState(jnp.zeros((), jnp.int32), jnp.full((self.max_steps, self.action_dim), jnp.nan))
+        return s, jnp.zeros((1,), jnp.float32)
+
+    def step(self, s, action, key):
+        log = s.log.at[s.t].set(action)
+        t = s.t + 1
+        success = t == self.success_step
+        timeout = (t >= self.max_steps) & ~success
+        obs = t.astype(jnp.float32)[None]
+        return TraceState(t, log), obs, success.astype(jnp.float32), success | timeout, {
+            "success": success, "truncated": timeout}
+
+    def hold_action(self, s):
+        return jnp.full((self.action_dim,), -5.0)  # distinguishable from any noise value
+
+
+def identity_policy(obs_dim: int, action_dim: int, H: int) -> flow.FlowPolicy:
+    """A flow policy whose velocity is zero, so that denoise(w) == w exactly."""
+    cfg = flow.FlowPolicyConfig(obs_dim=obs_dim, action_dim=action_dim, H=H, hidden=8, depth=1, context_dim=4)
+    policy = flow.FlowPolicy(cfg, rngs=nnx.Rngs(0))
+    policy.expert.out.kernel[...] = jnp.zeros_like(policy.expert.out.kernel[...])
+    policy.expert.out.bias[...] = jnp.zeros_like(policy.expert.out.bias[...])
+    return policy
+
+
+@pytest.fixture
+def trace_env():
+    return TraceEnv()

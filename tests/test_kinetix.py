@@ -1,0 +1,231 @@
+"""Kinetix adapter, PPO expert and demonstration chunking (tier 1; the Kinetix PPO/demo runs are slow)."""
+
+from __future__ import annotations
+
+import math
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from arli.envs.kinetix import KinetixConfig, _load, available_levels, make_kinetix, resolve_level
+from arli.envs.toy import ToyEnv
+from arli.pretrain import demos, ppo
+
+RTC_LEVELS = os.environ.get("ARLI_RTC_LEVELS", "/work/shared/reference/kinetix_levels_rtc")
+
+
+@pytest.mark.parametrize("level", ["l/mjc_swimmer", "l/mjc_walker", "l/car_launch", "rtc:car_launch.json"])
+def test_levels_load_with_protocol_shapes(level):
+    if level.startswith("rtc:"):
+        level = os.path.join(RTC_LEVELS, level[4:])
+        if not os.path.exists(level):
+            pytest.skip(f"RTC level copies not found at {RTC_LEVELS}")
+    env = make_kinetix(KinetixConfig(level=level))
+    assert (env.obs_dim, env.action_dim, env.max_steps) == (679, 6, 256)
+    state, obs = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
+    assert obs.shape == (679,) and obs.dtype == jnp.float32
+    out = jax.eval_shape(env.step, state, jnp.zeros(6), jax.random.PRNGKey(0))
+    _, obs2, reward, done, info = out
+    assert obs2.shape == (679,) and reward.shape == () and reward.dtype == jnp.float32
+    assert done.dtype == jnp.bool_ and set(info) == {"success", "truncated"}
+    assert env.hold_action(state).shape == (6,)
+    assert hash(env) == hash(make_kinetix(KinetixConfig(level=level)))
+
+
+def test_unknown_level_lists_available():
+    with pytest.raises(ValueError, match="Unknown Kinetix level") as err:
+        make_kinetix(KinetixConfig(level="l/no_such_level"))
+    assert "l/mjc_swimmer" in str(err.value) and "l/car_launch" in str(err.value)
+    assert "l/mjc_walker" in available_levels()
+    with pytest.raises(ValueError):
+        resolve_level("/tmp/definitely/missing.json")
+
+
+def test_step_compiles_once_and_dense_reward():
+    """One jitted step of the sparse and the dense env (+ the package's own dense reward): traced
+    once over many steps although the package's state changes `last_distance`'s weak type."""
+    sparse = make_kinetix(KinetixConfig())
+    dense = make_kinetix(KinetixConfig(dense_reward=True))
+    kenv, params, *_ = _load(resolve_level("l/mjc_swimmer"), 256)
+    package_params = params.replace(dense_reward_scale=0.1)  # the level's own scale
+    traces = []
+
+    @jax.jit
+    def step(state, action, key):
+        traces.append(1)
+        s, obs, r_sparse, done, info = sparse.step(state, action, key)
+        _, _, r_dense, _, _ = dense.step(state, action, key)
+        _, _, r_package, _, _ = kenv.step_env(key, state, action, package_params)
+        return s, obs, r_sparse, r_dense, r_package, done, info
+
+    state, obs = sparse.reset(jax.random.PRNGKey(0))
+    rewards = []
+    for i in range(6):
+        action = jnp.array([1.0, -1.0, 0.5, 0.0, 0.0, 0.0]) * math.sin(i / 2 + 0.3)
+        state, obs, rs, rd, rp, done, info = step(state, action, jax.random.PRNGKey(i))
+        rewards.append((float(rs), float(rd), float(rp)))
+        assert not bool(done) and not bool(info["success"]) and not bool(info["truncated"])
+    # a time-out: the step that reaches max_steps ends the episode as truncated (same compiled step)
+    state = state.replace(timestep=jnp.int32(sparse.max_steps - 1))
+    _, _, _, _, _, done, info = step(state, jnp.zeros(6), jax.random.PRNGKey(9))
+    assert bool(done) and bool(info["truncated"]) and not bool(info["success"])
+    assert len(traces) == 1 and step._cache_size() == 1
+    assert obs.shape == (679,) and bool(jnp.all(jnp.isfinite(obs)))
+    rs, rd, rp = map(np.array, zip(*rewards))
+    assert np.all(rs == 0.0)  # sparse: no goal / hazard contact yet
+    assert rd[0] == 0.0 and np.any(rd[1:] != 0.0)  # dense: skipped on the first step, then non-zero
+    np.testing.assert_allclose(rd, rp, atol=1e-7)  # equals kinetix-env's own dense reward
+
+
+# ---------------------------------------------------------------- PPO
+
+
+def _tiny_ppo(**kw):
+    base = dict(num_envs=8, num_steps=16, num_minibatches=2, update_epochs=1, total_timesteps=256)
+    return ppo.PPOConfig(**(base | kw))
+
+
+def test_ppo_toy_runs_and_saves(tmp_path):
+    env = ToyEnv(fall_steps=8)
+    cfg = _tiny_ppo(hidden=16)
+    model, hist = ppo.train_ppo(env, cfg, seed=3, progress=False)
+    assert hist["env_steps"] == [128, 256]
+    for k in ("train/episode_return", "train/solve_rate", "train/steps_per_s", "train/value_loss"):
+        assert len(hist[k]) == 2 and all(math.isfinite(v) for v in hist[k]), (k, hist[k])
+    path = tmp_path / "expert.msgpack"
+    ppo.save_expert(path, model, cfg, {"env": {"level": "toy"}})
+    loaded, cfg2, meta = ppo.load_expert(path)
+    obs = jnp.linspace(-1, 1, 12).reshape(3, 4)
+    np.testing.assert_array_equal(loaded.mean_action(obs), model.mean_action(obs))
+    np.testing.assert_array_equal(loaded.value(obs), model.value(obs))
+    assert cfg2 == cfg and meta == {"env": {"level": "toy"}}
+
+
+def test_gae_matches_loop():
+    rng = np.random.default_rng(0)
+    T, N = 7, 3
+    r, v, nv = (rng.normal(size=(T, N)).astype(np.float32) for _ in range(3))
+    done = rng.random((T, N)) < 0.3
+    term = done & (rng.random((T, N)) < 0.5)
+    adv, ret = ppo.gae(jnp.array(r), jnp.array(v), jnp.array(nv), jnp.array(term), jnp.array(done), 0.9, 0.8)
+    want = np.zeros((T, N), np.float32)
+    a = np.zeros(N, np.float32)
+    for t in reversed(range(T)):
+        delta = r[t] + 0.9 * nv[t] * (1 - term[t]) - v[t]
+        a = delta + 0.9 * 0.8 * (1 - done[t]) * a
+        want[t] = a
+    np.testing.assert_allclose(adv, want, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(ret, want + v, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.slow
+def test_ppo_same_seed_same_numbers():
+    env, cfg = ToyEnv(fall_steps=8), _tiny_ppo(hidden=16)
+    _, h1 = ppo.train_ppo(env, cfg, seed=5, progress=False)
+    _, h2 = ppo.train_ppo(env, cfg, seed=5, progress=False)
+    assert h1["train/policy_loss"] == h2["train/policy_loss"] and h1["train/value_loss"] == h2["train/value_loss"]
+
+
+@pytest.mark.slow
+def test_ppo_kinetix_tiny_run():
+    env = make_kinetix(KinetixConfig(dense_reward=True, max_steps=8))  # episodes end within the rollout
+    model, hist = ppo.train_ppo(env, _tiny_ppo(), seed=0, progress=False)
+    assert hist["env_steps"] == [128, 256]
+    for k, vals in hist.items():
+        assert all(math.isfinite(v) for v in vals), (k, vals)
+    assert hist["train/episodes"] == [16.0, 16.0]
+    res = ppo.evaluate(make_kinetix(KinetixConfig(max_steps=8)), model, num_envs=4)
+    assert 0.0 <= res["eval/solve_rate"] <= 1.0
+
+
+# ---------------------------------------------------------------- demonstrations
+
+
+def _hand_example():
+    """T=6, N=2. env 0: episodes [0..2] (success) and [3..5] (failure); env 1: [0..3] (success),
+    then [4, 5] unfinished. The action at (t, n) is 10 n + t."""
+    T, N = 6, 2
+    done = np.zeros((T, N), bool)
+    success = np.zeros((T, N), bool)
+    done[2, 0] = success[2, 0] = True
+    done[5, 0] = True
+    done[3, 1] = success[3, 1] = True
+    actions = (10 * np.arange(N)[None, :] + np.arange(T)[:, None]).astype(np.float32)[..., None]
+    obs = np.stack([np.broadcast_to(np.arange(T)[:, None], (T, N)), np.broadcast_to(np.arange(N), (T, N))], -1)
+    return {"obs": obs.astype(np.float32), "actions": actions, "done": done, "success": success}
+
+
+@pytest.mark.parametrize(
+    "pad, successful_only, want",
+    [
+        (True, False, {(0, 0): [0, 1, 2], (1, 0): [1, 2, -1], (2, 0): [2, -1, -1], (3, 0): [3, 4, 5],
+                       (4, 0): [4, 5, -1], (5, 0): [5, -1, -1], (0, 1): [10, 11, 12], (1, 1): [11, 12, 13],
+                       (2, 1): [12, 13, -1], (3, 1): [13, -1, -1]}),
+        (False, False, {(0, 0): [0, 1, 2], (3, 0): [3, 4, 5], (0, 1): [10, 11, 12], (1, 1): [11, 12, 13]}),
+        (True, True, {(0, 0): [0, 1, 2], (1, 0): [1, 2, -1], (2, 0): [2, -1, -1], (0, 1): [10, 11, 12],
+                      (1, 1): [11, 12, 13], (2, 1): [12, 13, -1], (3, 1): [13, -1, -1]}),
+        (False, True, {(0, 0): [0, 1, 2], (0, 1): [10, 11, 12], (1, 1): [11, 12, 13]}),
+    ],
+)
+def test_chunks_hand_example(pad, successful_only, want):
+    data = demos.build_dataset(_hand_example(), H=3, hold=np.array([-1.0]), pad=pad, successful_only=successful_only)
+    got = {(int(o[0]), int(o[1])): a[:, 0].tolist() for o, a in zip(data["obs"], data["actions"])}
+    assert got == want
+    for o, a, m in zip(data["obs"], data["actions"], data["mask"]):
+        np.testing.assert_array_equal(m, a[:, 0] != -1)
+    # episodes are ids shared by the samples of one episode
+    ep = {(int(o[0]), int(o[1])): e for o, e in zip(data["obs"], data["episode"])}
+    if (0, 0) in ep and (2, 0) in ep:
+        assert ep[(0, 0)] == ep[(2, 0)]
+    if (0, 0) in ep and (3, 0) in ep:
+        assert ep[(0, 0)] != ep[(3, 0)]
+
+
+@pytest.mark.parametrize("pad", [True, False])
+def test_chunks_agree_with_shared_chunk_dataset(pad):
+    from arli.pretrain.chunks import chunk_dataset
+
+    rng = np.random.default_rng(1)
+    T, N, H = 40, 5, 4
+    done = rng.random((T, N)) < 0.15
+    traj = {"obs": np.stack(np.meshgrid(np.arange(T), np.arange(N), indexing="ij"), -1).astype(np.float32),
+            "actions": rng.normal(size=(T, N, 2)).astype(np.float32), "done": done, "success": done}
+    hold = np.array([7.0, 7.0], np.float32)
+    mine = demos.build_dataset(traj, H, hold, pad=pad, successful_only=False)
+    X, Y = chunk_dataset(traj["obs"], traj["actions"], done, H, pad=hold if pad else None)
+    key = lambda obs, act: sorted((tuple(o), a.tobytes()) for o, a in zip(obs, act))
+    assert key(mine["obs"], mine["actions"]) == key(X, Y)
+
+
+def test_collect_demos_labels_are_expert_actions(tmp_path):
+    env = ToyEnv(fall_steps=6)
+    from flax import nnx
+
+    expert = ppo.ActorCritic(env.obs_dim, env.action_dim, ppo.PPOConfig(hidden=8), rngs=nnx.Rngs(0))
+    expert.actor.out.kernel[...] = jnp.ones_like(expert.actor.out.kernel[...])  # a non-zero policy
+    cfg = demos.DemoConfig(num_envs=8, num_steps=20, H=3, successful_only=False, pad=True)
+    data, stats = demos.collect_demos(env, expert, cfg, seed=0)
+    M = stats["dataset_size"]
+    assert data["obs"].shape == (M, 4) and data["actions"].shape == (M, 3, 1) and data["mask"].shape == (M, 3)
+    assert stats["episodes"] == 8 * 3 and 0.0 <= stats["expert_success_rate"] <= 1.0
+    np.testing.assert_allclose(data["actions"][:, 0], np.asarray(expert.mean_action(jnp.asarray(data["obs"]))), atol=1e-6)
+    path = tmp_path / "d" / "demos.npz"
+    demos.save_demos(path, data, stats)
+    data2, stats2 = demos.load_demos(path)
+    assert stats2["dataset_size"] == M and set(data2) == set(data)
+    np.testing.assert_array_equal(data2["actions"], data["actions"])
+    assert [p.name for p in path.parent.iterdir()] == ["demos.npz"]  # no temp file left
+
+
+@pytest.mark.slow
+def test_collect_demos_kinetix_shapes():
+    env = make_kinetix(KinetixConfig(max_steps=8, action_noise=0.1))
+    from flax import nnx
+
+    expert = ppo.ActorCritic(679, 6, ppo.PPOConfig(hidden=16), rngs=nnx.Rngs(0))
+    data, stats = demos.collect_demos(env, expert, demos.DemoConfig(num_envs=4, num_steps=16, H=4, successful_only=False))
+    assert data["obs"].shape == (stats["dataset_size"], 679) and data["actions"].shape[1:] == (4, 6)
+    assert stats["episodes"] == 8 and stats["dataset_size"] == 4 * 16

@@ -1,0 +1,133 @@
+"""The simulated asynchronous rollout executes exactly what arli.schedule says."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from arli import schedule
+from arli.agents.dsrl import NoiseConfig
+from arli.config import ConfigError, Timing
+from arli.rollout import simulate as sim
+from conftest import TraceEnv, identity_policy
+
+
+def run_episode(env, spec, n_cycles, seed=0):
+    policy = identity_policy(env.obs_dim, env.action_dim, spec.timing.H)
+    carry = sim.init_carry(env, spec, jax.random.PRNGKey(seed))
+    cycle = jax.jit(lambda p, c, k: sim.run_cycle(env, spec, p, None, "warmup", c, k, auto_reset=False))
+    outs, logs = [], []
+    for j in range(n_cycles):
+        logs.append(np.asarray(carry.env_state.log))
+        carry, trans, valid, stats = cycle(policy, carry, jax.random.PRNGKey(100 + j))
+        outs.append((jax.tree_util.tree_map(np.asarray, trans), bool(valid), stats))
+    return carry, outs
+
+
+@pytest.mark.parametrize(
+    "timing",
+    [Timing(8, 4, 4, 1), Timing(8, 4, 2, 1), Timing(8, 4, 3, 0), Timing(16, 8, 5, 5), Timing(8, 4, 4, 1, mode="sync"),
+     Timing(8, 3, 2, 1, mode="sync")],
+)
+def test_executed_actions_follow_the_schedule(timing):
+    env = TraceEnv(max_steps=30, action_dim=2)
+    spec = sim.RolloutSpec(timing=timing, rl_state="full", noise=NoiseConfig("full"))
+    n_cycles = 30 // timing.cycle_length + 2
+    carry, outs = run_episode(env, spec, n_cycles)
+    log = np.asarray(carry.env_state.log)
+    H, A, d = timing.H, 2, timing.d
+    chunks = [o[0]["actions"].reshape(H, A) for o in outs]  # identity policy: chunk == w
+    for t in range(30):
+        src = schedule.source_at(timing, t)
+        want = np.full(A, -5.0) if src.kind == "hold" else chunks[src.chunk][src.index]
+        np.testing.assert_array_equal(log[t], want, err_msg=f"step {t}: expected {src}")
+    # s_rl = (s_{S_j}, a_{S_j:S_j+d}, s_{S_j+d-d_rl}) with obs = step index
+    for j, (trans, valid, _) in enumerate(outs):
+        if schedule.rl_obs_step(timing, j) >= 30:
+            break
+        s_rl = trans["obs"]
+        assert s_rl[0] == schedule.backbone_obs_step(timing, j)
+        assert s_rl[-1] == schedule.rl_obs_step(timing, j)
+        inter = s_rl[1:-1].reshape(d, A)
+        for k, src in enumerate(schedule.intermediate_actions(timing, j)):
+            want = np.full(A, -5.0) if src.kind == "hold" else chunks[src.chunk][src.index]
+            np.testing.assert_array_equal(inter[k], want)
+        # next state of transition j is the state of decision j+1
+        if j + 1 < len(outs) and schedule.rl_obs_step(timing, j + 1) < 30:
+            np.testing.assert_array_equal(trans["next_obs"], outs[j + 1][0]["obs"])
+            assert trans["rewards"] == -1.0 and trans["masks"] == 1.0
+            np.testing.assert_allclose(trans["discounts"], spec.gamma ** timing.cycle_length, rtol=1e-6)
+
+
+def test_rl_state_variants_have_documented_sizes():
+    t = Timing(8, 4, 4, 1)
+    sizes = {v: sim.RolloutSpec(timing=t, rl_state=v).rl_state_dim(10, 3) for v in ("naive", "actions", "state", "full")}
+    assert sizes == {"naive": 10, "actions": 22, "state": 20, "full": 32}
+
+
+def test_success_transition_absorbs_and_episode_restarts_with_hold():
+    env = TraceEnv(max_steps=50, action_dim=1, success_step=9)
+    timing = Timing(8, 4, 4, 1)
+    spec = sim.RolloutSpec(timing=timing, rl_state="full", noise=NoiseConfig("full"))
+    policy = identity_policy(1, 1, 8)
+    carry = sim.init_carry(env, spec, jax.random.PRNGKey(0))
+    cycle = jax.jit(lambda p, c, k: sim.run_cycle(env, spec, p, None, "warmup", c, k))
+    # decisions at steps 3 and 7; step 9 (the 9th step) falls inside cycle 1 -> success there
+    carry, tr0, v0, _ = cycle(policy, carry, jax.random.PRNGKey(1))
+    carry, tr1, v1, st1 = cycle(policy, carry, jax.random.PRNGKey(2))
+    assert bool(v0) and bool(v1)
+    assert float(tr0["rewards"]) == -1.0 and float(tr0["masks"]) == 1.0
+    assert float(tr1["rewards"]) == 0.0 and float(tr1["masks"]) == 0.0
+    assert bool(st1["episodes"]) and bool(st1["successes"])
+    # the env was reset: a new episode whose prologue is pending
+    assert bool(carry.start) and int(carry.env_state.t) == 0
+    carry, tr2, _, _ = cycle(policy, carry, jax.random.PRNGKey(3))
+    log = np.asarray(carry.env_state.log)
+    np.testing.assert_array_equal(log[:4, 0], [-5.0] * 4)  # holds again while A0 is computed
+    assert tr2["obs"][0] == 0.0 and tr2["obs"][-1] == 3.0
+
+
+def test_timeout_bootstraps():
+    env = TraceEnv(max_steps=10, action_dim=1)
+    spec = sim.RolloutSpec(timing=Timing(8, 4, 4, 1), noise=NoiseConfig("full"))
+    _, outs = run_episode(env, spec, 3)
+    last = outs[1][0]  # decision at 7, cycle covers steps 7..10 -> time-out at step 10
+    assert outs[1][2]["episodes"] and last["masks"] == 1.0 and last["rewards"] == -1.0
+    assert int(outs[0][2]["env_steps"]) == 7 and int(outs[1][2]["env_steps"]) == 3
+
+
+def test_rtc_guidance_pulls_chunk_prefix_to_target():
+    from arli.policies import flow
+    from flax import nnx
+
+    cfg = flow.FlowPolicyConfig(obs_dim=4, action_dim=1, H=8, hidden=32, depth=2, context_dim=8)
+    policy = flow.FlowPolicy(cfg, rngs=nnx.Rngs(3))
+    ctx = policy.encode(jnp.zeros(4))
+    w = jax.random.normal(jax.random.PRNGKey(5), (8, 1))
+    Y = jnp.linspace(-1, 1, 8)[:, None]
+    from arli.policies import rtc as rtc_mod
+
+    W = rtc_mod.prefix_weights(8, 2, 4, "exp")
+    guided = flow.denoise(policy, ctx, w, rtc_mod.Guidance(Y, W, 5.0))
+    plain = flow.denoise(policy, ctx, w)
+    assert float(jnp.sum((guided[:2] - Y[:2]) ** 2)) < 0.5 * float(jnp.sum((plain[:2] - Y[:2]) ** 2))
+
+
+def test_invalid_specs_raise():
+    with pytest.raises(ConfigError, match="RTC"):
+        sim.RolloutSpec(timing=Timing(8, 4, 4, 1, mode="sync"), rtc=sim.RTCConfig())
+    with pytest.raises(ConfigError, match="rl_state"):
+        sim.RolloutSpec(rl_state="bogus")
+
+
+def test_evaluate_counts_each_episode_once():
+    env = TraceEnv(max_steps=12, action_dim=1, success_step=6)
+    spec = sim.RolloutSpec(timing=Timing(8, 4, 4, 1), noise=NoiseConfig("full"))
+    policy = identity_policy(1, 1, 8)
+    rate = jax.jit(lambda p, k: sim.evaluate(env, spec, p, None, "base", k, 5))(policy, jax.random.PRNGKey(0))
+    assert float(rate) == 1.0
+    env = TraceEnv(max_steps=12, action_dim=1)
+    rate = jax.jit(lambda p, k: sim.evaluate(env, spec, p, None, "base", k, 5))(policy, jax.random.PRNGKey(0))
+    assert float(rate) == 0.0

@@ -1,0 +1,111 @@
+"""Finetuning loop: determinism, one compile, checkpoint/resume without loss."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+
+from arli import checkpoint, presets, train
+from arli.config import ConfigError
+from arli.envs.toy import ToyEnv
+
+CFG = presets.get_preset("debug_toy")
+
+
+def _state(cfg, seed):
+    env = ToyEnv()
+    spec = train.rollout_spec(cfg)
+    return env, spec, train.init_state(cfg, env, spec, seed)
+
+
+def test_same_seed_same_result_bitwise():
+    env, spec, ts = _state(CFG, 0)
+    policy, _ = train.load_base_policy(CFG, env)
+    step = jax.jit(lambda p, t: train.train_iteration(env, spec, p, 2, t))
+    a, _ = step(policy, ts)
+    b, _ = step(policy, train.init_state(CFG, env, spec, 0))
+    c, _ = step(policy, train.init_state(CFG, env, spec, 1))
+    la, lb, lc = (jax.tree_util.tree_leaves(x) for x in (a, b, c))
+    assert all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb))
+    assert not all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lc) if x.shape == y.shape)
+
+
+def test_training_block_compiles_once():
+    traces = {"n": 0}
+
+    @dataclasses.dataclass(frozen=True)
+    class CountingToy(ToyEnv):
+        def step(self, s, a, k):
+            traces["n"] += 1  # runs only while tracing
+            return super().step(s, a, k)
+
+    env = CountingToy()
+    spec = train.rollout_spec(CFG)
+    policy, _ = train.load_base_policy(CFG, env)
+    _, train_j, _ = train._block_fns(env, spec, 2, 4)
+    ts = jax.vmap(lambda s: train.init_state(CFG, env, spec, s))(np.arange(2))
+    ts, _ = train_j(policy, ts, 3)
+    after_first = traces["n"]
+    for _ in range(3):
+        ts, _ = train_j(policy, ts, 3)
+    assert after_first > 0 and traces["n"] == after_first
+
+
+def test_resume_with_other_config_is_refused(tmp_path):
+    cfg = dataclasses.replace(CFG, env_steps=240, eval_every=160)
+    train.finetune(cfg, tmp_path / "run", progress=False)
+    with pytest.raises(ValueError, match="different config"):
+        train.finetune(dataclasses.replace(cfg, env_steps=560), tmp_path / "run", resume=True, progress=False)
+
+
+def test_interrupt_then_resume_loses_nothing(tmp_path, monkeypatch):
+    cfg = dataclasses.replace(CFG, env_steps=560, eval_every=160)
+    ref = train.finetune(cfg, tmp_path / "ref", progress=False)
+    calls = {"n": 0}
+    real = train.checkpoint.append_jsonl
+
+    def interrupt_after_two(path, rec):
+        real(path, rec)
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(train.checkpoint, "append_jsonl", interrupt_after_two)
+    with pytest.raises(KeyboardInterrupt):
+        train.finetune(cfg, tmp_path / "run", progress=False)
+    monkeypatch.setattr(train.checkpoint, "append_jsonl", real)
+    resumed = train.finetune(cfg, tmp_path / "run", resume=True, progress=False)
+    assert resumed["curve"] == ref["curve"]
+    assert resumed["final_success"] == ref["final_success"]
+    recs = checkpoint.read_jsonl(tmp_path / "run" / "metrics.jsonl")
+    assert [r["iteration"] for r in recs] == [r["iteration"] for r in checkpoint.read_jsonl(tmp_path / "ref" / "metrics.jsonl")]
+
+
+def test_existing_run_dir_needs_resume(tmp_path):
+    train.finetune(CFG, tmp_path / "r", progress=False)
+    with pytest.raises(ConfigError, match="--resume"):
+        train.finetune(CFG, tmp_path / "r", progress=False)
+
+
+def test_mismatched_base_policy_is_refused(tmp_path):
+    from arli.policies import flow
+    from flax import nnx
+
+    bad = flow.FlowPolicy(flow.FlowPolicyConfig(obs_dim=5, action_dim=1, H=8, hidden=8, depth=1), rngs=nnx.Rngs(0))
+    flow.save_policy(tmp_path / "bad.msgpack", bad)
+    cfg = dataclasses.replace(CFG, base_policy=str(tmp_path / "bad.msgpack"))
+    with pytest.raises(ConfigError, match="obs_dim=5"):
+        train.finetune(cfg, tmp_path / "r", progress=False)
+    cfg = dataclasses.replace(CFG, base_policy=str(tmp_path / "missing.msgpack"))
+    with pytest.raises(FileNotFoundError, match="missing.msgpack"):
+        train.finetune(cfg, tmp_path / "r2", progress=False)
+
+
+def test_unknown_preset_and_method():
+    with pytest.raises(ConfigError, match="available"):
+        presets.get_preset("nope")
+    with pytest.raises(ConfigError, match="choose one of"):
+        train.rollout_spec(dataclasses.replace(CFG, method="nope"))
