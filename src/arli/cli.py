@@ -11,6 +11,7 @@ from typing import Annotated
 import tyro
 
 from arli.config import ConfigError
+from arli.presets import FinetuneConfig
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,6 +76,20 @@ class Compare:
     """Where runs, summary.json and summary.png go."""
     delays: bool = False
     """Also measure the base policy's success at d = 0..e."""
+    workers: int = 2
+    """Methods trained in parallel local processes."""
+
+
+@dataclasses.dataclass(frozen=True)
+class FinetuneArgs(Finetune):
+    config: Annotated[FinetuneConfig, tyro.conf.arg(name="")] = FinetuneConfig()
+    """The run configuration (defaults come from --preset)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class CompareArgs(Compare):
+    config: Annotated[FinetuneConfig, tyro.conf.arg(name="")] = FinetuneConfig()
+    """The run configuration (defaults come from --preset)."""
 
 
 def _preset_cli(preset_default: str, args: list[str]):
@@ -94,12 +109,8 @@ def _finetune(args: list[str]) -> None:
     from arli import train
 
     base = _preset_cli("cpu_toy", args)
-
-    @dataclasses.dataclass(frozen=True)
-    class Args(Finetune):
-        config: Annotated[type(base), tyro.conf.arg(name="")] = base
-
-    a = tyro.cli(Args, args=args, prog="arli finetune", description=Finetune.__doc__)
+    a = tyro.cli(FinetuneArgs, args=args, default=FinetuneArgs(config=base), prog="arli finetune",
+                 description=Finetune.__doc__)
     run_dir = a.run_dir or f"runs/{a.preset}/{a.config.method}"
     s = train.finetune(a.config, run_dir, resume=a.resume)
     print(json.dumps({k: s[k] for k in ("method", "env_steps", "base_success", "final_success")}))
@@ -110,14 +121,10 @@ def _compare(args: list[str]) -> None:
     from arli.experiments import compare
 
     base = _preset_cli("cpu_toy", args)
-
-    @dataclasses.dataclass(frozen=True)
-    class Args(Compare):
-        config: Annotated[type(base), tyro.conf.arg(name="")] = base
-
-    a = tyro.cli(Args, args=args, prog="arli compare", description=Compare.__doc__)
+    a = tyro.cli(CompareArgs, args=args, default=CompareArgs(config=base), prog="arli compare",
+                 description=Compare.__doc__)
     out = Path(a.out_dir)
-    results = compare.run_methods(a.config, a.methods, out)
+    results = compare.run_methods(a.config, a.methods, out, workers=a.workers)
     by_delay = compare.base_success_by_delay(a.config, range(a.config.timing.e + 1), 1024) if a.delays else None
     summary = compare.summarise(a.config.env, a.config, results, by_delay)
     compare.write_summary(summary, out, a.config.env)
@@ -150,7 +157,30 @@ def _plot(a: Plot) -> None:
     print(f"wrote {a.out}")
 
 
+@dataclasses.dataclass(frozen=True)
+class Demo:
+    """The embedded default: ARLI vs naive asynchronous DSRL on the toy task (a few minutes on a CPU)."""
+
+    out_dir: str = "runs/demo"
+    """Where runs, summary.json and summary.png go."""
+    env_steps: int = 20_000
+    """Environment steps per seed."""
+
+
+def _demo(a: Demo) -> None:
+    import dataclasses as dc
+
+    from arli import presets
+
+    cfg = dc.replace(presets.get_preset("cpu_toy"), env_steps=a.env_steps)
+    print(f"arli demo: finetuning a shipped toy base policy at d={cfg.timing.d}, d_rl={cfg.timing.d_rl} "
+          f"with naive async DSRL and ARLI, {len(cfg.seeds)} seeds, {a.env_steps} env steps each")
+    _compare(["--preset", "cpu_toy", "--methods", "dsrl", "arli", "--out-dir", a.out_dir,
+              "--env-steps", str(a.env_steps)])
+
+
 COMMANDS = {
+    "demo": (Demo, _demo),
     "train-base": (TrainBase, _train_base),
     "finetune": (Finetune, None),
     "compare": (Compare, None),

@@ -75,7 +75,7 @@ PRESETS: dict[str, FinetuneConfig] = {
         env="toy", timing=Timing(H=8, e=4, d=4, d_rl=1), noise=NoiseConfig("repeated", 1.0),
         rtc=RTCConfig("exp", 5.0),
         sac=SACConfig(hidden=128, depth=2, num_critics=2, batch_size=256, utd=2, b_w=1.0),
-        gamma=0.99, num_envs=8, env_steps=40_000, warmup_transitions=512, eval_every=4_000,
+        gamma=0.99, num_envs=8, env_steps=30_000, warmup_transitions=512, eval_every=4_000,
         eval_episodes=256, buffer_capacity=20_000, seeds=(0, 1, 2),
     ),
     # Seconds: for tests and smoke runs.

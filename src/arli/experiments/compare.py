@@ -46,15 +46,38 @@ def base_success_by_delay(cfg: presets.FinetuneConfig, delays, num_episodes: int
     return out
 
 
-def run_methods(cfg: presets.FinetuneConfig, methods, out_dir: Path, resume: bool = True, progress: bool = True):
-    """Finetune every method (all seeds batched) under `out_dir/<method>`; returns their summaries."""
+def _finetune_one(cfg: presets.FinetuneConfig, run_dir: str, resume: bool, progress: bool) -> dict:
+    return train.finetune(cfg, run_dir, resume=resume, progress=progress)
+
+
+def run_methods(
+    cfg: presets.FinetuneConfig, methods, out_dir: Path, resume: bool = True, progress: bool = True, workers: int = 1
+) -> dict:
+    """Finetune every method (all seeds batched) under `out_dir/<method>`; returns their summaries.
+
+    With `workers > 1` methods run in that many local processes (one XLA CPU client each).
+    """
+    configs = {m: dataclasses.replace(cfg, method=m) for m in methods}
     results = {}
-    for m in methods:
-        c = dataclasses.replace(cfg, method=m)
-        results[m] = train.finetune(c, out_dir / m, resume=resume, progress=progress)
+
+    def report(m):
         f = results[m]["final_success"]
         print(f"  {m:<13} final success {np.mean(f):.3f} ± {stderr(f):.3f}  (base {np.mean(results[m]['base_success']):.3f})", flush=True)
-    return results
+
+    if workers <= 1:
+        for m, c in configs.items():
+            results[m] = _finetune_one(c, str(out_dir / m), resume, progress)
+            report(m)
+        return results
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+        futures = {pool.submit(_finetune_one, c, str(out_dir / m), resume, False): m for m, c in configs.items()}
+        for fut in cf.as_completed(futures):
+            results[futures[fut]] = fut.result()
+            report(futures[fut])
+    return {m: results[m] for m in methods}
 
 
 def summarise(benchmark: str, cfg: presets.FinetuneConfig, results: dict, base_by_delay: dict | None) -> dict:
