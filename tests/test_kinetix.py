@@ -211,7 +211,8 @@ def test_collect_demos_labels_are_expert_actions(tmp_path):
     M = stats["dataset_size"]
     assert data["obs"].shape == (M, 4) and data["actions"].shape == (M, 3, 1) and data["mask"].shape == (M, 3)
     assert stats["episodes"] == 8 * 3 and 0.0 <= stats["expert_success_rate"] <= 1.0
-    np.testing.assert_allclose(data["actions"][:, 0], np.asarray(expert.mean_action(jnp.asarray(data["obs"]))), atol=1e-6)
+    labels = np.asarray(expert.mean_action(jnp.asarray(data["obs"])))
+    np.testing.assert_allclose(data["actions"][:, 0], labels, atol=1e-6)
     path = tmp_path / "d" / "demos.npz"
     demos.save_demos(path, data, stats)
     data2, stats2 = demos.load_demos(path)
@@ -226,6 +227,7 @@ def test_collect_demos_kinetix_shapes():
     from flax import nnx
 
     expert = ppo.ActorCritic(679, 6, ppo.PPOConfig(hidden=16), rngs=nnx.Rngs(0))
-    data, stats = demos.collect_demos(env, expert, demos.DemoConfig(num_envs=4, num_steps=16, H=4, successful_only=False))
+    cfg = demos.DemoConfig(num_envs=4, num_steps=16, H=4, successful_only=False)
+    data, stats = demos.collect_demos(env, expert, cfg)
     assert data["obs"].shape == (stats["dataset_size"], 679) and data["actions"].shape[1:] == (4, 6)
     assert stats["episodes"] == 8 and stats["dataset_size"] == 4 * 16

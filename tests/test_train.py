@@ -58,7 +58,7 @@ def test_resume_with_other_config_is_refused(tmp_path):
     cfg = dataclasses.replace(CFG, env_steps=240, eval_every=160)
     train.finetune(cfg, tmp_path / "run", progress=False)
     with pytest.raises(ValueError, match="different config"):
-        train.finetune(dataclasses.replace(cfg, env_steps=560), tmp_path / "run", resume=True, progress=False)
+        train.finetune(dataclasses.replace(cfg, gamma=0.9), tmp_path / "run", resume=True, progress=False)
 
 
 def test_interrupt_then_resume_loses_nothing(tmp_path, monkeypatch):

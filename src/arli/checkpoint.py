@@ -108,8 +108,9 @@ def save(path: str | Path, tree: Any, meta: dict, config: Any = None) -> None:
     atomic_write_bytes(path, serialization.msgpack_serialize(payload))
 
 
-def load(path: str | Path, template: Any, config: Any = None) -> tuple[Any, dict]:
-    """Restore a pytree saved by `save` into the structure of `template`; checks shapes and config."""
+def load(path: str | Path, template: Any, config: Any = None, may_differ: tuple[str, ...] = ()) -> tuple[Any, dict]:
+    """Restore a pytree saved by `save` into the structure of `template`; checks shapes and config
+    (top-level config fields named in `may_differ`, such as a longer budget, may change)."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no checkpoint at {path}")
@@ -123,11 +124,12 @@ def load(path: str | Path, template: Any, config: Any = None) -> tuple[Any, dict
         saved = json.loads(payload["config"])
         now = json.loads(json.dumps(dataclasses.asdict(config), default=_json_default))
         if saved != now:
-            diff = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
-            raise ValueError(
-                f"checkpoint {path} was written with a different config (fields differ: {', '.join(diff)}); "
-                "resume with the same preset and overrides, or start a new run directory"
-            )
+            diff = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k) and k not in may_differ)
+            if diff:
+                    raise ValueError(
+                    f"checkpoint {path} was written with a different config (fields differ: {', '.join(diff)}); "
+                    "resume with the same preset and overrides, or start a new run directory"
+                )
     leaves_t, treedef = jax.tree_util.tree_flatten(template)
     saved_leaves = payload["leaves"]
     if len(saved_leaves) != len(leaves_t):

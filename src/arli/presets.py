@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Literal
 
+from arli.agents import dsrl
 from arli.agents.dsrl import NoiseConfig
 from arli.agents.sac import SACConfig
 from arli.config import ConfigError, Timing
@@ -58,16 +59,12 @@ class FinetuneConfig:
             raise ConfigError("sac.batch_size exceeds buffer_capacity")
 
 
-_PAPER_KINETIX_SAC = SACConfig(
-    hidden=256, depth=3, num_critics=10, batch_size=256, utd=20, b_w=1.0,
-    actor_lr=1e-4, critic_lr=3e-4, temp_lr=3e-4, tau=0.005,
-)
 
 PRESETS: dict[str, FinetuneConfig] = {
     # Paper appendix tables (Kinetix): exact values; a GPU preset (~1 s per transition on 2 CPU cores).
     "paper_kinetix": FinetuneConfig(
-        env="kinetix/l/mjc_swimmer", timing=Timing(H=8, e=4, d=4, d_rl=1), noise=NoiseConfig("repeated", 1.0),
-        rtc=RTCConfig("exp", 5.0), sac=_PAPER_KINETIX_SAC, gamma=0.999, num_envs=1, env_steps=1_000_000,
+        env="kinetix/l/mjc_swimmer", timing=Timing(H=8, e=4, d=4, d_rl=1), noise=dsrl.PAPER_KINETIX_NOISE,
+        rtc=RTCConfig("exp", 5.0), sac=dsrl.PAPER_KINETIX_SAC, gamma=0.999, num_envs=1, env_steps=1_000_000,
         warmup_transitions=500, eval_every=20_000, eval_episodes=50,
     ),
     # The toy task on 2 CPU cores: 2 critics, 2x128 nets, UTD 2, 8 envs per seed.

@@ -44,6 +44,10 @@ class TrainState:
     successes: jax.Array
 
 
+RESUMABLE_CHANGES = ("env_steps",)
+"""Config fields a resumed run may change (extending its budget); everything else must match."""
+
+
 def rollout_spec(cfg: presets.FinetuneConfig) -> sim.RolloutSpec:
     """The static rollout description of a config's method."""
     m = get_method(cfg.method)
@@ -143,8 +147,9 @@ def finetune(cfg: presets.FinetuneConfig, run_dir: str | Path, resume: bool = Fa
     ckpt_path, metrics_path = run_dir / "checkpoint.msgpack", run_dir / "metrics.jsonl"
     template = jax.vmap(lambda s: init_state(cfg, env, spec, s))(seeds)
     if resume and ckpt_path.exists():
-        ts, meta = checkpoint.load(ckpt_path, template, config=cfg)
+        ts, meta = checkpoint.load(ckpt_path, template, config=cfg, may_differ=RESUMABLE_CHANGES)
         done_iters = meta["iteration"]
+        checkpoint.write_json(run_dir / "config.json", checkpoint.config_record(cfg))
         history = checkpoint.read_jsonl(metrics_path, max_iteration=done_iters)
     else:
         if resume:

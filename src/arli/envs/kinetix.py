@@ -29,7 +29,9 @@ sparse +1 / -1 / 0, from which hazard termination is read), and adds the dense t
 with the package's formula, when `KinetixConfig.dense_reward` is on (`dense_reward` equals the
 package's own reward at scale 0.1; `tests/test_kinetix.py` checks that). `info["success"]` is the
 package's `GoalR` on the last step; `info["truncated"]` is the time-out with neither goal nor hazard.
-The package's own auto-reset is off (`auto_reset=False`): callers reset.
+A NaN in the physics state ends the episode as terminal (the package's rule); its observation is
+returned with NaN/inf replaced by 0. The package's own auto-reset is off (`auto_reset=False`):
+callers reset.
 """
 
 from __future__ import annotations
@@ -110,7 +112,7 @@ def resolve_level(level: str) -> str:
 
 @functools.cache
 def _load(path: str, max_steps: int):
-    """(kinetix env with auto-reset off, env_params with dense scale 0, level state, dense scale)."""
+    """(kinetix env, auto-reset off; its params, dense scale 0; level state; level dense scale; obs_dim; action_dim)."""
     from kinetix.environment import ActionType, ObservationType, make_kinetix_env
     from kinetix.util.saving import load_from_json_file
 
@@ -200,7 +202,8 @@ class KinetixEnv:
         timeout = state.timestep >= self.config.max_steps
         truncated = done & timeout & (sparse == 0.0)
         info = {"success": success, "truncated": truncated}
-        return state, obs.astype(jnp.float32), reward.astype(jnp.float32), jnp.asarray(done, bool), info
+        obs = jnp.nan_to_num(obs.astype(jnp.float32), nan=0.0, posinf=0.0, neginf=0.0)  # NaN physics ends the episode
+        return state, obs, reward.astype(jnp.float32), jnp.asarray(done, bool), info
 
     def hold_action(self, state: KinetixState) -> jax.Array:
         """Motors and thrusters off (zero torque / thrust)."""

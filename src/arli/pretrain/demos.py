@@ -161,6 +161,7 @@ def save_demos(path: str | os.PathLike, data: dict, stats: dict) -> None:
             np.savez(f, **data, meta=np.array(json.dumps({"format": FORMAT, **stats})))
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -211,6 +212,11 @@ def _main() -> None:
     env = make_kinetix(KinetixConfig(level=level, dense_reward=False, action_noise=args.env_action_noise,
                                      max_steps=int(saved_env.get("max_steps", 256))))
     data, stats = collect_demos(env, expert, args.demos, args.seed)
+    if stats["dataset_size"] == 0:
+        raise SystemExit(
+            f"no demonstrations kept: the expert solved {stats['successes']} of {stats['episodes']} episodes "
+            "(successful_only is on); train the expert longer or pass --demos.no-successful-only"
+        )
     stats |= {"level": level, "env_action_noise": args.env_action_noise, "expert": os.path.abspath(args.expert)}
     save_demos(args.out, data, stats)
     print(json.dumps({k: v for k, v in stats.items() if k != "config"}, indent=2))

@@ -108,8 +108,9 @@ class ActorCritic(nnx.Module):
     """Separate tanh MLP actor (Gaussian mean) and critic, plus a learned state-independent log-std."""
 
     def __init__(self, obs_dim: int, action_dim: int, config: PPOConfig, *, rngs: nnx.Rngs):
-        self.actor = MLP(obs_dim, config.hidden, config.depth, action_dim, rngs=rngs, activation=jnp.tanh, zero_last=True)
-        self.critic = MLP(obs_dim, config.hidden, config.depth, 1, rngs=rngs, activation=jnp.tanh)
+        h, d = config.hidden, config.depth
+        self.actor = MLP(obs_dim, h, d, action_dim, rngs=rngs, activation=jnp.tanh, zero_last=True)
+        self.critic = MLP(obs_dim, h, d, 1, rngs=rngs, activation=jnp.tanh)
         self.log_std = nnx.Param(jnp.full((action_dim,), config.init_log_std, jnp.float32))
 
     def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -137,7 +138,7 @@ def gae(rewards, values, next_values, terminals, dones, gamma: float, lam: float
 
     def body(adv, x):
         r, v, nv, term, d = x
-        delta = r + gamma * nv * (1.0 - term) - v
+        delta = r + gamma * jnp.where(term > 0, 0.0, nv) - v  # where, not *: V(s_T) may be NaN
         adv = delta + gamma * lam * (1.0 - d) * adv
         return adv, adv
 
@@ -182,7 +183,8 @@ def make_iteration(env, config: PPOConfig, graphdef, tx) -> Callable[[Runner], t
             obs=obs, raw=raw, logp=logp, value=value, reward=reward, next_value=next_value, done=done,
             terminal=done & ~info["truncated"], success=info["success"], ep_return=ep_ret, ep_length=ep_len,
         )
-        carry = (params, env_state, sel(reset_obs, next_obs), jnp.where(done, 0.0, ep_ret), jnp.where(done, 0, ep_len), rng)
+        obs = sel(reset_obs, next_obs)
+        carry = (params, env_state, obs, jnp.where(done, 0.0, ep_ret), jnp.where(done, 0, ep_len), rng)
         return carry, out
 
     def loss_fn(params, mb):
@@ -320,7 +322,8 @@ def train_ppo(
                 f"steps {row['env_steps'] / 1e6:.2f}M  solve {row['train/solve_rate']:.2f}  "
                 f"ret {row['train/episode_return']:.3f}  {row['train/steps_per_s']:.0f} st/s"
             ))
-    return nnx.merge(graphdef, jax.device_get(runner.params)), history
+    params = jax.tree_util.tree_map(jnp.asarray, jax.device_get(runner.params))  # one device, uncommitted
+    return nnx.merge(graphdef, params), history
 
 
 def jsonl_logger(path: str | os.PathLike) -> Callable[[dict], None]:
@@ -370,19 +373,21 @@ def load_expert(path: str | os.PathLike) -> tuple[ActorCritic, PPOConfig, dict]:
         for k in kp:
             node = node[str(k.key)]
         if np.shape(node) != np.shape(ref):
-            raise ValueError(f"{path!r}: parameter {jax.tree_util.keystr(kp)} has shape {np.shape(node)}, expected {np.shape(ref)}")
+            raise ValueError(
+                f"{path!r}: parameter {jax.tree_util.keystr(kp)} has shape {np.shape(node)}, expected {np.shape(ref)}"
+            )
         leaves.append(jnp.asarray(node, dtype=ref.dtype))
     nnx.replace_by_pure_dict(state, jax.tree_util.tree_unflatten(treedef, leaves))
     nnx.update(model, state)
     return model, config, json.loads(payload["meta"])
 
 
-def evaluate(env, model: ActorCritic, num_envs: int = 256, seed: int = 0, deterministic: bool = True) -> dict:
-    """Solve rate and mean return of one episode in each of `num_envs` envs (max_steps steps)."""
+def evaluate(env, model: ActorCritic, num_envs: int = 256, seed: int = 0) -> dict:
+    """Solve rate and mean return of one episode (max_steps) in each of `num_envs` envs, with the
+    deterministic (mean) and the stochastic policy; both in one compiled program."""
     low, high = float(getattr(env, "action_low", -1.0)), float(getattr(env, "action_high", 1.0))
 
-    @jax.jit
-    def run(model, key):
+    def episodes(model, key, stochastic):
         k0, key = jax.random.split(key)
         state, obs = jax.vmap(env.reset)(jax.random.split(k0, num_envs))
 
@@ -390,8 +395,9 @@ def evaluate(env, model: ActorCritic, num_envs: int = 256, seed: int = 0, determ
             state, obs, alive, ret, solved = c
             ka, ks = jax.random.split(k)
             mean, log_std, _ = model(obs)
-            a = mean if deterministic else mean + jnp.exp(log_std) * jax.random.normal(ka, mean.shape)
-            state, obs, r, done, info = jax.vmap(env.step)(state, jnp.clip(a, low, high), jax.random.split(ks, num_envs))
+            a = mean + stochastic * jnp.exp(log_std) * jax.random.normal(ka, mean.shape)
+            a = jnp.clip(a, low, high)
+            state, obs, r, done, info = jax.vmap(env.step)(state, a, jax.random.split(ks, num_envs))
             ret = ret + alive * r
             solved = solved | (alive & info["success"])
             return (state, obs, alive & ~done, ret, solved), None
@@ -400,8 +406,10 @@ def evaluate(env, model: ActorCritic, num_envs: int = 256, seed: int = 0, determ
         (_, _, _, ret, solved), _ = jax.lax.scan(body, init, jax.random.split(key, env.max_steps))
         return ret.mean(), solved.mean()
 
-    ret, solved = jax.device_get(run(model, jax.random.PRNGKey(seed)))
-    return {"eval/return": float(ret), "eval/solve_rate": float(solved)}
+    run = jax.jit(jax.vmap(episodes, in_axes=(None, 0, 0)))
+    ret, solved = jax.device_get(run(model, jax.random.split(jax.random.PRNGKey(seed), 2), jnp.array([0.0, 1.0])))
+    return {"eval/return": float(ret[0]), "eval/solve_rate": float(solved[0]),
+            "eval/return_stochastic": float(ret[1]), "eval/solve_rate_stochastic": float(solved[1])}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -432,9 +440,8 @@ def _main() -> None:
     model, history = train_ppo(env, args.ppo, args.seed, log_fn=jsonl_logger(args.out + ".jsonl"))
     eval_env = make_kinetix(dataclasses.replace(args.env, dense_reward=False))
     result = evaluate(eval_env, model, args.eval_envs, seed=args.seed + 1)
-    result_stoch = evaluate(eval_env, model, args.eval_envs, seed=args.seed + 1, deterministic=False)
     meta = {"env": dataclasses.asdict(args.env), "seed": args.seed, "env_steps": history["env_steps"][-1],
-            **result, "eval/solve_rate_stochastic": result_stoch["eval/solve_rate"]}
+            "train/solve_rate": history["train/solve_rate"][-1], **result}
     save_expert(args.out, model, args.ppo, meta)
     print(json.dumps(meta, indent=2))
 

@@ -1,0 +1,51 @@
+"""End to end: the CLI on the debug preset trains, resumes with a larger budget, evaluates, plots."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from arli import cli
+
+pytestmark = pytest.mark.slow
+
+
+def test_finetune_resume_eval_plot(tmp_path, capsys):
+    run = str(tmp_path / "run")
+    cli.main(["finetune", "--preset", "debug_toy", "--run-dir", run, "--env-steps", "240"])
+    recs = [json.loads(x) for x in open(f"{run}/metrics.jsonl")]
+    assert [r["iteration"] for r in recs] == [0, 5]
+    cli.main(["finetune", "--preset", "debug_toy", "--run-dir", run, "--env-steps", "400", "--resume"])
+    recs = [json.loads(x) for x in open(f"{run}/metrics.jsonl")]
+    assert [r["iteration"] for r in recs] == [0, 5, 10]
+    assert recs[-1]["env_steps_mean"] > recs[1]["env_steps_mean"]
+    saved = json.load(open(f"{run}/config.json"))
+    assert saved["config"]["env_steps"] == 400 and saved["arli_version"]
+    capsys.readouterr()
+    cli.main(["eval", "--run-dir", run, "--episodes", "8"])
+    out = json.loads(capsys.readouterr().out)
+    assert 0.0 <= out["eval/success"][0] <= 1.0 and out["iteration"] == 10
+    cli.main(["plot", "--run-dirs", run, "--out", str(tmp_path / "p.png")])
+    assert (tmp_path / "p.png").stat().st_size > 1000
+
+
+@pytest.mark.parametrize(
+    "args, fragment",
+    [
+        (["finetune", "--preset", "nope"], "unknown preset"),
+        (["finetune", "--preset", "debug_toy", "--timing.d", "6"], "d <= e"),
+        (["finetune", "--preset", "debug_toy", "--method", "bogus"], "choose one of"),
+        (["finetune", "--preset", "debug_toy", "--base-policy", "/nonexistent/p.msgpack"], "/nonexistent/p.msgpack"),
+        (["eval", "--run-dir", "/nonexistent/run"], "config.json"),
+    ],
+)
+def test_bad_input_gives_one_clear_error(tmp_path, args, fragment):
+    if args[0] == "finetune":
+        args = args + ["--run-dir", str(tmp_path / "r")]
+    proc = subprocess.run([sys.executable, "-m", "arli.cli", *args], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2, proc.stderr
+    assert fragment in proc.stderr
+    assert "Traceback" not in proc.stderr
