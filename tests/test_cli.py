@@ -17,17 +17,17 @@ def test_finetune_resume_eval_plot(tmp_path, capsys):
     run = str(tmp_path / "run")
     cli.main(["finetune", "--preset", "debug_toy", "--run-dir", run, "--env-steps", "240"])
     recs = [json.loads(x) for x in open(f"{run}/metrics.jsonl")]
-    assert [r["iteration"] for r in recs] == [0, 5]
+    assert [r["iteration"] for r in recs] == [0, 14]  # warm-up 16 cycles x 2 envs x 4 steps, then 14 iterations
     cli.main(["finetune", "--preset", "debug_toy", "--run-dir", run, "--env-steps", "400", "--resume"])
     recs = [json.loads(x) for x in open(f"{run}/metrics.jsonl")]
-    assert [r["iteration"] for r in recs] == [0, 5, 10]
+    assert [r["iteration"] for r in recs] == [0, 14, 34]
     assert recs[-1]["env_steps_mean"] > recs[1]["env_steps_mean"]
     saved = json.load(open(f"{run}/config.json"))
     assert saved["config"]["env_steps"] == 400 and saved["arli_version"]
     capsys.readouterr()
     cli.main(["eval", "--run-dir", run, "--episodes", "8"])
     out = json.loads(capsys.readouterr().out)
-    assert 0.0 <= out["eval/success"][0] <= 1.0 and out["iteration"] == 10
+    assert 0.0 <= out["eval/success"][0] <= 1.0 and out["iteration"] == 34
     cli.main(["plot", "--run-dirs", run, "--out", str(tmp_path / "p.png")])
     assert (tmp_path / "p.png").stat().st_size > 1000
 

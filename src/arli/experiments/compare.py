@@ -12,7 +12,6 @@ import jax
 import numpy as np
 
 from arli import checkpoint, presets, train
-from arli.config import Timing
 from arli.envs import registry
 from arli.rollout import simulate as sim
 

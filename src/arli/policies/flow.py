@@ -12,7 +12,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import os
-import tempfile
 from typing import Any, Callable
 
 import flax.serialization
@@ -23,6 +22,7 @@ import optax
 from flax import nnx
 from rich.progress import Progress
 
+from arli.checkpoint import atomic_write_bytes
 from arli.nn import MLP
 from arli.policies import rtc
 
@@ -266,20 +266,7 @@ def save_policy(path: str | os.PathLike, policy: FlowPolicy, meta: dict | None =
         "meta": {} if meta is None else dict(meta),
         "params": _params_dict(policy),
     }
-    data = flax.serialization.msgpack_serialize(payload)
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=".msgpack")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    atomic_write_bytes(path, flax.serialization.msgpack_serialize(payload))
 
 
 def load_policy(path: str | os.PathLike) -> tuple[FlowPolicy, dict]:

@@ -20,14 +20,16 @@ kept (an unfinished episode has no outcome yet). Same conventions as `arli.pretr
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 import os
-import tempfile
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from arli.checkpoint import atomic_write_bytes
 
 FORMAT = "arli-demos"
 
@@ -152,21 +154,9 @@ def collect_demos(env, expert, config: DemoConfig = DemoConfig(), seed: int = 0)
 
 def save_demos(path: str | os.PathLike, data: dict, stats: dict) -> None:
     """Write the dataset and its stats (JSON in `meta`) to one `.npz`, atomically (tmp + os.replace)."""
-    path = os.fspath(path)
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=".npz")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **data, meta=np.array(json.dumps({"format": FORMAT, **stats})))
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    buf = io.BytesIO()
+    np.savez(buf, **data, meta=np.array(json.dumps({"format": FORMAT, **stats})))
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def load_demos(path: str | os.PathLike) -> tuple[dict, dict]:
