@@ -12,6 +12,7 @@ import tyro
 
 from arli.config import ConfigError
 from arli.presets import FinetuneConfig
+from arli.pretrain.kinetix import PretrainConfig
 
 
 @dataclasses.dataclass(frozen=True)
@@ -179,8 +180,34 @@ def _demo(a: Demo) -> None:
               "--env-steps", str(a.env_steps)])
 
 
+@dataclasses.dataclass(frozen=True)
+class PretrainArgs:
+    """Build a Kinetix base policy: PPO expert -> demonstrations -> BC -> success at d = 0..4."""
+
+    config: Annotated[PretrainConfig, tyro.conf.arg(name="")] = PretrainConfig()
+    """Pipeline settings (CPU budget by default)."""
+    ship: bool = False
+    """Copy the policy and its model card into the package's shipped assets."""
+    delay_episodes: int = 512
+    """Episodes per delay and execution mode for the model card."""
+
+
+def _pretrain(args: list[str]) -> None:
+    env = None
+    if args and not args[0].startswith("-"):
+        env, args = args[0], args[1:]
+        if not env.startswith("kinetix/"):
+            raise ConfigError(f"pretrain builds Kinetix base policies (kinetix/<level>); got {env!r}. For the toy task use train-base")
+    a = tyro.cli(PretrainArgs, args=args, prog="arli pretrain", description=PretrainArgs.__doc__)
+    cfg = a.config if env is None else dataclasses.replace(a.config, level=env.removeprefix("kinetix/"))
+    from arli.pretrain.kinetix import finish
+
+    finish(cfg, ship=a.ship, delay_episodes=a.delay_episodes)
+
+
 COMMANDS = {
     "demo": (Demo, _demo),
+    "pretrain": (PretrainArgs, None),
     "train-base": (TrainBase, _train_base),
     "finetune": (Finetune, None),
     "compare": (Compare, None),
@@ -208,6 +235,8 @@ def main(argv: list[str] | None = None) -> None:
             _finetune(rest)
         elif name == "compare":
             _compare(rest)
+        elif name == "pretrain":
+            _pretrain(rest)
         else:
             cls, fn = COMMANDS[name]
             fn(tyro.cli(cls, args=rest, prog=f"arli {name}", description=cls.__doc__))

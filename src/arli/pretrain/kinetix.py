@@ -1,0 +1,147 @@
+"""Base policies for Kinetix levels: PPO expert -> demonstrations -> BC flow policy -> model card.
+
+`arli pretrain kinetix/<level>` runs the stages in order and skips any stage whose output already
+exists in the work directory, so an interrupted pipeline continues where it stopped. Differences
+from the RTC pipeline (DESIGN.md section 3): a plain PPO expert (no RPO) for ~6M steps instead of
+65M, 262k demonstration transitions instead of ~1M, and BC stopped early (5 epochs by default; ARLI
+used RTC's checkpoint after 5 of 32 epochs) so that the base policy leaves room for RL.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from arli import checkpoint
+from arli.envs.kinetix import KinetixConfig, make_kinetix
+from arli.policies import flow
+from arli.pretrain import demos as demos_mod
+from arli.pretrain import ppo
+
+
+@dataclasses.dataclass(frozen=True)
+class PretrainConfig:
+    """The whole base-policy pipeline for one Kinetix level (CPU budget by default)."""
+
+    level: str = "l/mjc_swimmer"
+    """Packaged level name or level JSON path."""
+    work_dir: str = "runs/pretrain"
+    """Stage outputs go to <work_dir>/<level>/ (expert, demos, policy, model card)."""
+    ppo: ppo.PPOConfig = ppo.PPOConfig()
+    """Expert PPO (dense reward on); ~40 min for 6.3M steps on 2 CPU cores."""
+    demos: demos_mod.DemoConfig = demos_mod.DemoConfig()
+    """Demonstration rollout and chunking (H = 8)."""
+    env_action_noise: float = 0.1
+    """Gaussian action noise in the env while collecting demonstrations (RTC pipeline: 0.1)."""
+    bc_epochs: int = 5
+    """BC epochs (deliberately early, as ARLI's base policy)."""
+    bc_hidden: int = 256
+    """Width of the flow policy's MLPs."""
+    bc_depth: int = 3
+    """Hidden layers of the flow policy's MLPs."""
+    bc_lr: float = 3e-4
+    """BC Adam learning rate."""
+    num_steps: int = 5
+    """Euler denoising steps of the base policy."""
+    seed: int = 0
+    """Seed of every stage."""
+
+
+def _level_dir(cfg: PretrainConfig) -> Path:
+    return Path(cfg.work_dir) / cfg.level.replace("/", "_").replace(".json", "")
+
+
+def pretrain(cfg: PretrainConfig) -> Path:
+    """Run (or continue) the pipeline; returns the path of the BC base policy."""
+    out = _level_dir(cfg)
+    out.mkdir(parents=True, exist_ok=True)
+    checkpoint.write_json(out / "pretrain_config.json", checkpoint.config_record(cfg))
+    expert_path, demos_path, policy_path = out / "expert.msgpack", out / "demos.npz", out / "policy.msgpack"
+    t0 = time.time()
+    if not expert_path.exists():
+        env = make_kinetix(KinetixConfig(level=cfg.level, dense_reward=True))
+        print(f"[1/3] PPO expert on {cfg.level}: {cfg.ppo.total_timesteps} steps")
+        model, history = ppo.train_ppo(env, cfg.ppo, cfg.seed, log_fn=ppo.jsonl_logger(str(expert_path) + ".jsonl"))
+        result = ppo.evaluate(make_kinetix(KinetixConfig(level=cfg.level)), model, 256, seed=cfg.seed + 1)
+        meta = {"env": {"level": cfg.level, "max_steps": 256}, "seed": cfg.seed, "env_steps": history["env_steps"][-1], **result}
+        ppo.save_expert(expert_path, model, cfg.ppo, meta)
+        print(json.dumps(result))
+    expert, _, expert_meta = ppo.load_expert(expert_path)
+    if not demos_path.exists():
+        print("[2/3] demonstrations")
+        env = make_kinetix(KinetixConfig(level=cfg.level, action_noise=cfg.env_action_noise))
+        data, stats = demos_mod.collect_demos(env, expert, cfg.demos, cfg.seed)
+        if stats["dataset_size"] == 0:
+            raise RuntimeError(f"the expert in {expert_path} solved no episode; train it longer (--ppo.total-timesteps)")
+        demos_mod.save_demos(demos_path, data, stats | {"level": cfg.level, "env_action_noise": cfg.env_action_noise})
+    data, demo_stats = demos_mod.load_demos(demos_path)
+    if not policy_path.exists():
+        print(f"[3/3] BC flow policy on {data['obs'].shape[0]} chunks, {cfg.bc_epochs} epochs")
+        fc = flow.FlowPolicyConfig(
+            obs_dim=data["obs"].shape[1], action_dim=data["actions"].shape[2], H=data["actions"].shape[1],
+            hidden=cfg.bc_hidden, depth=cfg.bc_depth, num_steps=cfg.num_steps,
+        )
+        policy, losses = flow.train_bc(fc, data["obs"], data["actions"], seed=cfg.seed, epochs=cfg.bc_epochs, lr=cfg.bc_lr)
+        meta = {
+            "env": f"kinetix/{cfg.level}", "expert": {k: v for k, v in expert_meta.items() if k.startswith("eval/")},
+            "expert_env_steps": expert_meta.get("env_steps"), "demo_samples": int(data["obs"].shape[0]),
+            "demo_expert_success": demo_stats.get("expert_success_rate"), "env_action_noise": cfg.env_action_noise,
+            "bc_epochs": cfg.bc_epochs, "bc_loss": [float(x) for x in losses], "seed": cfg.seed,
+            "pipeline_wall_s": time.time() - t0,
+        }
+        flow.save_policy(policy_path, policy, meta)
+    print(f"base policy: {policy_path}")
+    return policy_path
+
+
+def model_card(policy_path: Path, success_by_delay: dict, episodes: int) -> str:
+    """A short markdown model card: how the policy was trained, data size, success at d = 0..4."""
+    _, meta = flow.load_policy(policy_path)
+    rows = "\n".join(
+        f"| {d} | {r['async']:.3f} | {r['rtc']:.3f} | {r['sync']:.3f} |" for d, r in sorted(success_by_delay.items(), key=lambda x: int(x[0]))
+    )
+    return f"""# Base policy for {meta.get('env')}
+
+- Expert: PPO (2x256 tanh MLPs, dense distance reward on), {meta.get('expert_env_steps')} env steps;
+  deterministic solve rate {meta.get('expert', {}).get('eval/solve_rate')} over 256 episodes (sparse reward).
+- Demonstrations: {meta.get('demo_samples')} chunks (H = 8) from successful expert episodes with Gaussian
+  action noise {meta.get('env_action_noise')} in the env; expert success while collecting {meta.get('demo_expert_success')}.
+- BC: flow matching, {meta.get('bc_epochs')} epochs, 5 Euler steps; final loss {np.round(meta.get('bc_loss', [np.nan])[-1], 4)}.
+- Success of the base policy (repeated N(0, I) noise, e = 4, H = 8, {episodes} episodes each):
+
+| d | async | async + RTC | sync |
+|---|---|---|---|
+{rows}
+"""
+
+
+def finish(cfg: PretrainConfig, ship: bool = False, delay_episodes: int = 512) -> Path:
+    """Pipeline, then the base policy's success at d = 0..4 (model card), optionally shipped."""
+    import shutil
+    from importlib import resources
+
+    from arli.experiments.compare import base_success_by_delay
+    from arli.envs.registry import shipped_policy_name
+    from arli.presets import FinetuneConfig
+    from arli.rollout.simulate import RTCConfig
+
+    policy_path = pretrain(cfg)
+    env_name = f"kinetix/{cfg.level}"
+    fc = FinetuneConfig(env=env_name, base_policy=str(policy_path), rtc=RTCConfig("exp", 5.0))
+    by_delay = base_success_by_delay(fc, range(fc.timing.e + 1), delay_episodes, seed=cfg.seed)
+    card = model_card(policy_path, by_delay, delay_episodes)
+    out = policy_path.parent
+    checkpoint.write_json(out / "base_success_by_delay.json", {"episodes": delay_episodes, "success": by_delay})
+    checkpoint.atomic_write_bytes(out / "MODEL_CARD.md", card.encode())
+    print(card)
+    if ship:
+        assets = Path(str(resources.files("arli") / "assets" / "policies"))
+        name = shipped_policy_name(env_name)
+        shutil.copyfile(policy_path, assets / name)
+        checkpoint.atomic_write_bytes(assets / name.replace(".msgpack", ".md"), card.encode())
+        print(f"shipped {assets / name}")
+    return policy_path
