@@ -1,0 +1,136 @@
+"""Throughput of the finetuning loop on a Kinetix level, next to the raw environment and the FLOP limit.
+
+    python benchmarks/kinetix_throughput.py [--level l/mjc_swimmer] [--presets cpu_kinetix paper_kinetix]
+
+Writes results/kinetix/throughput.json. Per preset: environment steps/s and SAC gradient updates/s
+of the jitted training block (rollout + updates, all seeds batched), compile excluded; the raw
+`scan(vmap(step))` throughput of the same level in the same run; XLA's FLOP count of one update
+and the matmul FLOP/s this CPU reaches, giving the update rate a pure-FLOP bound would allow.
+Throughput does not depend on the policy's weights, so a freshly initialised base policy of the
+right shape stands in when no trained one is given.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from arli import checkpoint, presets, train
+from arli.agents import sac
+from arli.envs import registry
+from arli.experiments.compare import machine
+from arli.policies import flow
+
+
+def timed(fn, *args, repeats=3):
+    out = fn(*args)
+    jax.block_until_ready(out)
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        out = fn(*args)
+        jax.block_until_ready(out)
+        best = min(best, time.perf_counter() - t)
+    return best, out
+
+
+def raw_env_throughput(env, num_envs=256, num_steps=64) -> float:
+    """Env steps/s of scan(vmap(step)) with random actions (one device)."""
+
+    def run(key):
+        states, obs = jax.vmap(env.reset)(jax.random.split(key, num_envs))
+
+        def body(s, k):
+            a = jax.random.uniform(k, (num_envs, env.action_dim), minval=-1, maxval=1)
+            s, *_ = jax.vmap(env.step)(s, a, jax.random.split(k, num_envs))
+            return s, None
+
+        return jax.lax.scan(body, states, jax.random.split(key, num_steps))[0]
+
+    dt, _ = timed(jax.jit(run), jax.random.PRNGKey(0))
+    return num_envs * num_steps / dt
+
+
+def matmul_flops_per_s(n=1024) -> float:
+    """Achieved float32 matmul FLOP/s on this CPU (a practical peak)."""
+    a = jnp.ones((n, n), jnp.float32)
+    f = jax.jit(lambda x: x @ x)
+    dt, _ = timed(f, a, repeats=5)
+    return 2 * n**3 / dt
+
+
+def update_flops(cfg, obs_dim, w_dim) -> float:
+    agent = sac.create(jax.random.PRNGKey(0), cfg.sac, obs_dim, w_dim)
+    batch = dict(
+        obs=jnp.zeros((cfg.sac.batch_size, obs_dim)), actions=jnp.zeros((cfg.sac.batch_size, w_dim)),
+        rewards=jnp.zeros(cfg.sac.batch_size), masks=jnp.ones(cfg.sac.batch_size),
+        discounts=jnp.ones(cfg.sac.batch_size), next_obs=jnp.zeros((cfg.sac.batch_size, obs_dim)),
+    )
+    cost = sac.update.lower(agent, batch, jax.random.PRNGKey(1)).compile().cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    return float(cost["flops"])
+
+
+def loop_throughput(cfg, env, policy, iters: int) -> dict:
+    spec = train.rollout_spec(cfg)
+    num_updates = cfg.sac.utd * cfg.num_envs
+    _, train_j, _ = train._block_fns(env, spec, num_updates, 1)
+    ts = jax.vmap(lambda s: train.init_state(cfg, env, spec, s))(jnp.asarray(cfg.seeds))
+    ts = jax.vmap(lambda t: train.collect(env, spec, policy, "warmup", t)[0])(ts)  # a non-empty buffer
+    t = time.perf_counter()
+    ts, _ = train_j(policy, ts, iters)
+    jax.block_until_ready(ts)
+    compile_s = time.perf_counter() - t
+    dt, _ = timed(lambda p, s: train_j(p, s, iters), policy, ts, repeats=2)
+    seeds = len(cfg.seeds)
+    steps = iters * cfg.num_envs * spec.timing.cycle_length * seeds
+    return {
+        "seeds": seeds, "num_envs": cfg.num_envs, "utd": cfg.sac.utd, "num_critics": cfg.sac.num_critics,
+        "iterations_timed": iters, "first_call_s": compile_s,
+        "env_steps_per_s": steps / dt, "updates_per_s": iters * num_updates * seeds / dt,
+        "obs_dim": spec.rl_state_dim(env.obs_dim, env.action_dim), "w_dim": spec.w_dim(env.action_dim),
+    }
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--level", default="l/mjc_swimmer")
+    p.add_argument("--presets", nargs="+", default=["cpu_kinetix", "paper_kinetix"])
+    p.add_argument("--method", default="arli")
+    p.add_argument("--iters", type=int, default=4)
+    p.add_argument("--base-policy", default=None)
+    p.add_argument("--out", default="results/kinetix/throughput.json")
+    args = p.parse_args()
+    env_name = f"kinetix/{args.level}"
+    env = registry.make_env(env_name)
+    if args.base_policy:
+        policy, _ = flow.load_policy(args.base_policy)
+    else:
+        policy = flow.FlowPolicy(flow.FlowPolicyConfig(obs_dim=env.obs_dim, action_dim=env.action_dim, H=8), rngs=nnx.Rngs(0))
+    raw = raw_env_throughput(env)
+    peak = matmul_flops_per_s()
+    out = {"benchmark": "kinetix_throughput", "command": "python " + " ".join(sys.argv), "machine": machine(),
+           "level": args.level, "method": args.method, "raw_env_steps_per_s": raw, "matmul_flops_per_s": peak, "presets": {}}
+    for name in args.presets:
+        cfg = dataclasses.replace(presets.get_preset(name), env=env_name, method=args.method)
+        r = loop_throughput(cfg, env, policy, args.iters)
+        flops = update_flops(cfg, r["obs_dim"], r["w_dim"])
+        r["update_flops"] = flops
+        r["flop_limit_updates_per_s"] = peak / flops
+        r["updates_vs_flop_limit"] = r["updates_per_s"] / r["flop_limit_updates_per_s"]
+        r["env_steps_vs_raw_env"] = r["env_steps_per_s"] / raw
+        out["presets"][name] = r
+        print(name, {k: round(v, 3) if isinstance(v, float) else v for k, v in r.items()}, flush=True)
+    checkpoint.write_json(Path(args.out), out)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
