@@ -19,6 +19,8 @@ class Method:
     rtc: bool
     """RTC inpainting guidance towards the committed actions."""
     description: str = ""
+    residual: bool = False
+    """Residual RL on the executed actions instead of noise steering (DESIGN section 6)."""
 
 
 METHODS: dict[str, Method] = {
@@ -29,6 +31,7 @@ METHODS: dict[str, Method] = {
     "arli_state": Method("async", "state", False, "ARLI ablation: s_{t-d} + intermediate state s_{t-d_rl}"),
     "arli": Method("async", "full", False, "ARLI: s_{t-d}, intermediate actions and s_{t-d_rl}"),
     "arli_rtc": Method("async", "full", True, "ARLI with RTC guidance"),
+    "residual": Method("async", "naive", False, "Residual RL (ResFiT-style) on s_t and the base action", residual=True),
 }
 
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Literal
 
-from arli.agents import dsrl
+from arli.agents import dsrl, residual
 from arli.agents.dsrl import NoiseConfig
 from arli.agents.sac import SACConfig
 from arli.config import ConfigError, Timing
@@ -31,6 +31,10 @@ class FinetuneConfig:
     """RTC guidance settings, used by the *_rtc methods."""
     sac: SACConfig = SACConfig()
     """Noise-space SAC hyperparameters (b_w, critics, UTD, learning rates)."""
+    residual_sac: SACConfig = residual.PAPER_KINETIX_RESIDUAL_SAC
+    """SAC hyperparameters of the residual baseline (paper residual table; b_w <= 0.1)."""
+    residual_gamma: float = 0.99
+    """Per-step discount of the residual baseline (its transitions are single steps)."""
     reward: Literal["dsrl", "sum"] = "dsrl"
     """Latent-MDP reward: dsrl (-1 per chunk, 0 at success) or the summed env reward."""
     gamma: float = 0.999
@@ -57,6 +61,10 @@ class FinetuneConfig:
             raise ConfigError("warmup_transitions exceeds buffer_capacity; raise --buffer-capacity")
         if self.sac.batch_size > self.buffer_capacity:
             raise ConfigError("sac.batch_size exceeds buffer_capacity")
+        try:
+            residual.check_residual_config(self.residual_sac)
+        except ValueError as err:
+            raise ConfigError(str(err)) from err
 
 
 
@@ -106,7 +114,7 @@ def config_from_dict(d: dict) -> FinetuneConfig:
 
     from arli.agents.dsrl import NoiseConfig as _Noise
 
-    nested = {"timing": Timing, "noise": _Noise, "rtc": RTCConfig, "sac": SACConfig}
+    nested = {"timing": Timing, "noise": _Noise, "rtc": RTCConfig, "sac": SACConfig, "residual_sac": SACConfig}
 
     def build(cls, values: dict):
         names = {f.name for f in dataclasses.fields(cls)}

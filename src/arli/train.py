@@ -54,8 +54,14 @@ def rollout_spec(cfg: presets.FinetuneConfig) -> sim.RolloutSpec:
     timing = dataclasses.replace(cfg.timing, mode=m.mode)
     return sim.RolloutSpec(
         timing=timing, rl_state=m.rl_state, rtc=cfg.rtc if m.rtc else None, noise=cfg.noise,
-        reward=cfg.reward, gamma=cfg.gamma, b_w=cfg.sac.b_w,
+        reward=cfg.reward, gamma=cfg.residual_gamma if m.residual else cfg.gamma,
+        b_w=sac_config(cfg).b_w, residual=m.residual,
     )
+
+
+def sac_config(cfg: presets.FinetuneConfig) -> sac.SACConfig:
+    """The SAC settings of the config's method (residual RL has its own table)."""
+    return cfg.residual_sac if get_method(cfg.method).residual else cfg.sac
 
 
 def init_state(cfg: presets.FinetuneConfig, env: Env, spec: sim.RolloutSpec, seed: jax.Array) -> TrainState:
@@ -64,7 +70,7 @@ def init_state(cfg: presets.FinetuneConfig, env: Env, spec: sim.RolloutSpec, see
     k_agent, k_env, k_run = (jax.random.fold_in(root, i) for i in range(3))
     obs_dim = spec.rl_state_dim(env.obs_dim, env.action_dim)
     w_dim = spec.w_dim(env.action_dim)
-    agent = sac.create(k_agent, cfg.sac, obs_dim, w_dim)
+    agent = sac.create(k_agent, sac_config(cfg), obs_dim, w_dim)
     example = sim.make_transition(
         obs=jnp.zeros(obs_dim), actions=jnp.zeros(w_dim), rewards=jnp.float32(0), masks=jnp.float32(0),
         discounts=jnp.float32(0), next_obs=jnp.zeros(obs_dim),
@@ -82,6 +88,8 @@ def collect(env: Env, spec: sim.RolloutSpec, policy: flow.FlowPolicy, act_mode: 
     carries, trans, valid, stats = jax.vmap(
         lambda c, k: sim.run_cycle(env, spec, policy, ts.agent, act_mode, c, k)
     )(ts.carries, keys)
+    if spec.residual:  # [N, L] per-step transitions -> [N * L]
+        trans, valid = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), (trans, valid))
     buffer = replay.add(ts.buffer, trans, valid)
     ts = ts.replace(
         buffer=buffer, carries=carries, rng=rng,
@@ -139,7 +147,7 @@ def finetune(cfg: presets.FinetuneConfig, run_dir: str | Path, resume: bool = Fa
     env = registry.make_env(cfg.env)
     spec = rollout_spec(cfg)
     policy, _ = load_base_policy(cfg, env)
-    num_updates = cfg.sac.utd * cfg.num_envs
+    num_updates = sac_config(cfg).utd * cfg.num_envs * spec.transitions_per_cycle
     warm_j, train_j, eval_j = _block_fns(env, spec, num_updates, cfg.eval_episodes)
     seeds = jnp.asarray(cfg.seeds, jnp.int32)
     eval_key = lambda i: jax.vmap(lambda s: jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(s), 99), i))(seeds)
@@ -159,14 +167,15 @@ def finetune(cfg: presets.FinetuneConfig, run_dir: str | Path, resume: bool = Fa
         run_dir.mkdir(parents=True, exist_ok=True)
         checkpoint.write_json(run_dir / "config.json", checkpoint.config_record(cfg))
         ts, done_iters, history = template, 0, []
-        warm_cycles = math.ceil(cfg.warmup_transitions / cfg.num_envs)
+        warm_cycles = math.ceil(cfg.warmup_transitions / (cfg.num_envs * spec.transitions_per_cycle))
         ts = warm_j(policy, ts, warm_cycles)
         base = np.asarray(eval_j(policy, ts.agent, eval_key(0), "base"))
         history.append(_record(0, ts, {"eval/success": base.tolist(), "eval/base_success": base.tolist()}))
     checkpoint.write_jsonl(metrics_path, history)
 
     L = spec.timing.cycle_length
-    total_iters = math.ceil(max(cfg.env_steps - cfg.warmup_transitions * L, 0) / (cfg.num_envs * L))
+    warm_steps = math.ceil(cfg.warmup_transitions / (cfg.num_envs * spec.transitions_per_cycle)) * cfg.num_envs * L
+    total_iters = math.ceil(max(cfg.env_steps - warm_steps, 0) / (cfg.num_envs * L))
     block = max(1, math.ceil(cfg.eval_every / (cfg.num_envs * L)))
     from rich.progress import Progress
 

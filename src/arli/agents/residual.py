@@ -24,7 +24,7 @@ MAX_RESIDUAL_B_W = 0.1
 PAPER_KINETIX_RESIDUAL_SAC = SACConfig(
     hidden=256, depth=3, num_critics=10, critic_reduction="mean", entropy_backup=False,
     actor_lr=1e-6, critic_lr=1e-4, tau=0.005, b_w=0.1, actor_zero_last=True,
-    batch_size=256, utd=4,
+    batch_size=256, utd=4, critic_scores="executed",
 )
 PAPER_ALOHA_RESIDUAL_SAC = dataclasses.replace(PAPER_KINETIX_RESIDUAL_SAC, hidden=128)
 

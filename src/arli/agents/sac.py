@@ -70,6 +70,9 @@ class SACConfig:
     """Minibatch size of one gradient step."""
     utd: int = 20
     """Gradient steps per (chunk) transition; used by the training loop, not by `update`."""
+    critic_scores: Literal["action", "executed"] = "action"
+    """What the critic scores: Q(obs, action), or for residual RL (DESIGN section 6) the executed
+    action: Q(s, a_base + a_res) where obs = (s, a_base) ends with the base action."""
 
     def __post_init__(self) -> None:
         def need(ok: bool, msg: str) -> None:
@@ -97,6 +100,7 @@ class SACConfig:
         )
         need(self.batch_size >= 1, f"batch_size must be >= 1, got {self.batch_size}")
         need(self.utd >= 1, f"utd must be >= 1, got {self.utd}")
+        need(self.critic_scores in ("action", "executed"), f"critic_scores must be 'action' or 'executed', got {self.critic_scores!r}")
 
     def resolved_target_entropy(self, act_dim: int) -> float:
         """Target entropy: the configured value, else -act_dim/2 (paper tables: -d/2)."""
@@ -131,18 +135,25 @@ class CriticEnsemble(nnx.Module):
     """E MLP heads with LayerNorm on concat(obs, act), params stacked on a leading [E] axis."""
 
     def __init__(self, obs_dim: int, act_dim: int, config: SACConfig, *, rngs: nnx.Rngs):
+        self.executed = config.critic_scores == "executed"
+        in_dim = obs_dim if self.executed else obs_dim + act_dim
+
         @nnx.split_rngs(splits=config.num_critics)
         @nnx.vmap(in_axes=(0,), out_axes=0)
         def make(rngs: nnx.Rngs) -> MLP:
             return MLP(
-                obs_dim + act_dim, config.hidden, config.depth, 1,
+                in_dim, config.hidden, config.depth, 1,
                 rngs=rngs, layer_norm=config.critic_layer_norm,
             )
 
         self.heads = make(rngs)
 
     def __call__(self, obs: jax.Array, actions: jax.Array) -> jax.Array:
-        x = jnp.concatenate([obs, actions], axis=-1)  # [b, o + a]
+        if self.executed:  # obs = (s, a_base): score (s, a_base + a_res)
+            a = actions.shape[-1]
+            x = jnp.concatenate([obs[..., :-a], obs[..., -a:] + actions], axis=-1)  # [b, o]
+        else:
+            x = jnp.concatenate([obs, actions], axis=-1)  # [b, o + a]
         return _apply_heads(self.heads, x)[..., 0]  # [E, b]
 
 
@@ -166,7 +177,7 @@ def _optimizers(config: SACConfig) -> tuple[optax.GradientTransformation, ...]:
     return optax.adam(config.actor_lr), optax.adam(config.critic_lr), optax.adam(config.temp_lr)
 
 
-_ARCH_FIELDS = ("hidden", "depth", "num_critics", "critic_layer_norm", "actor_zero_last")
+_ARCH_FIELDS = ("hidden", "depth", "num_critics", "critic_layer_norm", "actor_zero_last", "critic_scores")
 
 
 @functools.partial(jax.jit, static_argnames=("arch", "obs_dim", "act_dim"))

@@ -66,6 +66,9 @@ class RolloutSpec:
     """Per-step discount; a chunk transition is discounted by gamma ** cycle_length."""
     b_w: float = 1.0
     """Noise magnitude bound of pi_rl (warm-up noise is kept inside it)."""
+    residual: bool = False
+    """Residual RL (DESIGN section 6): the base policy samples N(0, I) noise and pi_rl adds
+    a_res = b_w tanh(.) to every executed action, acting on (s_t, a_t) each step."""
 
     def __post_init__(self):
         if self.rtc is not None and self.timing.mode != "async":
@@ -79,7 +82,9 @@ class RolloutSpec:
             raise ConfigError(f"rl_state must be naive|actions|state|full, got {self.rl_state!r}")
 
     def rl_state_dim(self, obs_dim: int, action_dim: int) -> int:
-        """Size of the flat s_rl vector."""
+        """Size of the flat s_rl vector (residual RL: (s_t, a_t))."""
+        if self.residual:
+            return obs_dim + action_dim
         n = obs_dim
         if self.rl_state in ("actions", "full"):
             n += self.timing.d * action_dim
@@ -88,8 +93,13 @@ class RolloutSpec:
         return n
 
     def w_dim(self, action_dim: int) -> int:
-        """Size of pi_rl's output w."""
-        return dsrl.w_dim(self.noise, self.timing.H, action_dim)
+        """Size of pi_rl's output (w, or a_res for residual RL)."""
+        return action_dim if self.residual else dsrl.w_dim(self.noise, self.timing.H, action_dim)
+
+    @property
+    def transitions_per_cycle(self) -> int:
+        """Latent transitions a cycle emits: one chunk decision, or one per step for residual RL."""
+        return self.timing.cycle_length if self.residual else 1
 
 
 @struct.dataclass
@@ -175,6 +185,51 @@ def _play(env: Env, env_state, obs, alive, actions, keys):
     return env_state, obs, alive, out
 
 
+def _play_residual(env, spec, agent, act_mode, env_state, obs, alive, base_actions, next_base_action, key):
+    """`_play` with residual RL: each step executes a_t + a_res, a_res = pi_rl(s_t, a_t).
+
+    Emits one transition per step: ((s_t, a_t), a_res, r, mask, gamma, (s_{t+1}, a_{t+1})), where
+    a_{t+1} after the cycle's last step is the next cycle's first committed action. Reward: -1 per
+    step, 0 with mask 0 at success, -1/(1-gamma) with mask 0 at a failure terminal.
+    """
+    L, A = base_actions.shape
+    b_w = agent.config.b_w if agent is not None else spec.b_w
+
+    def body(c, xs):
+        s, o, alive = c
+        a, a_next, k = xs
+        k_act, k_env = jax.random.split(k)
+        x = jnp.concatenate([o, a])
+        if act_mode == "policy":
+            a_res = sac.sample_actions(agent, x, k_act)
+        elif act_mode == "mean":
+            a_res = sac.sample_actions(agent, x, k_act, deterministic=True)
+        elif act_mode == "warmup":
+            a_res = jax.random.uniform(k_act, (A,), minval=-b_w, maxval=b_w) * dsrl.SUPPORT_MARGIN
+        else:
+            a_res = jnp.zeros((A,), jnp.float32)
+        s2, o2, r, done, info = env.step(s, a + a_res, k_env)
+        s = jax.tree_util.tree_map(lambda new, old: jnp.where(alive, new, old), s2, s)
+        o_next = jnp.where(alive, o2, o)
+        success, truncated = alive & info["success"], alive & info["truncated"]
+        terminal = alive & done & ~truncated
+        reward = jnp.where(success, 0.0, jnp.where(terminal, -1.0 / (1.0 - spec.gamma), -1.0))
+        trans = make_transition(
+            obs=x, actions=a_res, rewards=jnp.float32(reward), masks=jnp.where(terminal, 0.0, 1.0),
+            discounts=jnp.float32(spec.gamma), next_obs=jnp.concatenate([o_next, a_next]),
+        )
+        out = dict(reward=jnp.where(alive, r, 0.0), success=success, truncated=truncated,
+                   done=alive & done, stepped=alive, obs=o_next)
+        return (s, o_next, alive & ~done), (out, trans, alive)
+
+    next_actions = jnp.concatenate([base_actions[1:], next_base_action[None]], axis=0)
+    keys = jax.random.split(key, L)
+    (env_state, obs, alive_end), (out, trans, valid) = jax.lax.scan(
+        body, (env_state, obs, alive), (base_actions, next_actions, keys)
+    )
+    return env_state, obs, alive_end, out, (trans, valid)
+
+
 def run_cycle(
     env: Env,
     spec: RolloutSpec,
@@ -203,7 +258,7 @@ def run_cycle(
     # 2. decision: pi_rl chooses w from s_rl; the base policy denoises it
     intermediate = carry.committed[:d]  # [d, A]
     s_rl = rl_state(spec, carry.obs_b, intermediate, obs)
-    w = _choose_w(spec, agent, act_mode, s_rl, A, k_w)
+    w = _choose_w(spec, agent, "base" if spec.residual else act_mode, s_rl, A, k_w)
     context = policy.encode(carry.obs_b)
     guidance = None
     if spec.rtc is not None:
@@ -227,7 +282,12 @@ def run_cycle(
     from_chunk = chunk[jnp.clip(pos - offset, 0, H - 1)]
     from_next = committed[jnp.clip(pos - L, 0, H - 1)]
     actions = jnp.where((pos < d)[:, None], from_committed, jnp.where((pos < L)[:, None], from_chunk, from_next))
-    env_state, obs_end, alive_end, out = _play(env, env_state, obs, alive, actions, jax.random.split(k_steps, L))
+    if spec.residual:
+        env_state, obs_end, alive_end, out, res = _play_residual(
+            env, spec, agent, act_mode, env_state, obs, alive, actions, committed[n_pre], k_steps
+        )
+    else:
+        env_state, obs_end, alive_end, out = _play(env, env_state, obs, alive, actions, jax.random.split(k_steps, L))
 
     obs_seq = jnp.concatenate([obs[None], out["obs"]], axis=0)  # [L+1, O]
     obs_b_next = obs_seq[L - n_pre]  # s_{S_{j+1}}
@@ -248,6 +308,8 @@ def run_cycle(
         obs=s_rl, actions=w, rewards=jnp.float32(reward), masks=jnp.float32(mask),
         discounts=discount, next_obs=s_rl_next,
     )
+    if spec.residual:
+        transition, decided = res  # [L] per-step transitions and their validity
     episode_over = pro["done"].any() | ended
     stats = dict(
         env_steps=pro["stepped"].sum() + out["stepped"].sum(),

@@ -1,0 +1,65 @@
+"""Base policies on Kinetix levels across delays: sync, naive async and RTC execution, d = 0..4, e = 4.
+
+    python benchmarks/kinetix_base.py [--levels l/mjc_swimmer ...] [--episodes 512]
+
+Writes results/kinetix/base/summary.json and summary.png. The RTC pipeline evaluated 2048
+episodes per point; the CPU default here is 512 (stated in the file).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+from arli import checkpoint, presets
+from arli.envs.registry import base_policy_path
+from arli.experiments.compare import base_success_by_delay, machine
+from arli.rollout.simulate import RTCConfig
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--levels", nargs="+", default=["l/mjc_swimmer", "l/mjc_walker", "l/car_launch"])
+    p.add_argument("--episodes", type=int, default=512)
+    p.add_argument("--out", default="results/kinetix/base")
+    args = p.parse_args()
+    out = {"benchmark": "kinetix_base", "command": "python " + " ".join(sys.argv), "machine": machine(),
+           "episodes": args.episodes, "e": 4, "H": 8, "noise": "repeated N(0, I)", "levels": {}, "missing": []}
+    for level in args.levels:
+        env = f"kinetix/{level}"
+        try:
+            path = base_policy_path(env)
+        except FileNotFoundError as err:
+            out["missing"].append({"level": level, "reason": str(err)})
+            continue
+        cfg = presets.FinetuneConfig(env=env, rtc=RTCConfig("exp", 5.0))
+        out["levels"][level] = {"policy": path.name, "success": base_success_by_delay(cfg, range(5), args.episodes)}
+        print(level, out["levels"][level]["success"], flush=True)
+    outdir = Path(args.out)
+    checkpoint.write_json(outdir / "summary.json", out)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = max(len(out["levels"]), 1)
+    fig, axes = plt.subplots(1, n, figsize=(4.5 * n, 3.6), squeeze=False)
+    for ax, (level, r) in zip(axes[0], out["levels"].items()):
+        ds = sorted(r["success"], key=int)
+        for k in ("sync", "async", "rtc"):
+            ax.plot([int(d) for d in ds], [r["success"][d][k] for d in ds], "o-", label=k)
+        ax.set_title(level)
+        ax.set_xlabel("inference delay d")
+        ax.set_ylabel("base success")
+        ax.set_ylim(0, 1)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(outdir / "summary.png", dpi=120)
+    print(f"wrote {outdir}/summary.json")
+
+
+if __name__ == "__main__":
+    main()
