@@ -29,7 +29,8 @@ def run_episode(env, spec, n_cycles, seed=0):
 @pytest.mark.parametrize(
     "timing",
     [Timing(8, 4, 4, 1), Timing(8, 4, 2, 1), Timing(8, 4, 3, 0), Timing(16, 8, 5, 5), Timing(8, 4, 4, 1, mode="sync"),
-     Timing(8, 3, 2, 1, mode="sync")],
+     Timing(8, 3, 2, 1, mode="sync"), Timing(8, 4, 2, 1, first_chunk="zero_latency"),
+     Timing(8, 4, 4, 1, first_chunk="zero_latency")],
 )
 def test_executed_actions_follow_the_schedule(timing):
     env = TraceEnv(max_steps=30, action_dim=2)

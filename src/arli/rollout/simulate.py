@@ -4,7 +4,8 @@ One decision cycle per latent-MDP step, for one environment (callers vmap over e
 seeds). A cycle starts at a decision point `S_j + d - d_rl`:
 
     1. at an episode start, a prologue plays the hold action for `d - d_rl` steps from `s_0`
-       (the first chunk is being computed from `s_0`);
+       (the first chunk is being computed from `s_0`); with `first_chunk="zero_latency"` the
+       first chunk is decided at `s_0` instead and the prologue plays its own first positions;
     2. `pi_rl` sees `s_rl = (s_{S_j}, a_{S_j : S_j+d}, s_{S_j+d-d_rl})` (or an ablation of it) and
        chooses `w`; the frozen base policy denoises `encode(s_{S_j})` from `w`, RTC-guided towards
        the committed actions if enabled;
@@ -73,11 +74,6 @@ class RolloutSpec:
     def __post_init__(self):
         if self.rtc is not None and self.timing.mode != "async":
             raise ConfigError("RTC guidance needs timing.mode='async' (nothing is committed past a sync hold)")
-        if self.timing.first_chunk != "hold":
-            raise ConfigError(
-                "the simulated rollout implements first_chunk='hold'; the zero-latency first chunk is "
-                "described by arli.schedule but not simulated yet"
-            )
         if self.rl_state not in ("naive", "actions", "state", "full"):
             raise ConfigError(f"rl_state must be naive|actions|state|full, got {self.rl_state!r}")
 
@@ -145,6 +141,8 @@ def init_carry(env: Env, spec: RolloutSpec, key: jax.Array) -> Carry:
     """A fresh episode about to play its prologue."""
     env_state, obs = env.reset(key)
     committed, valid = _hold_committed(env, spec, env_state)
+    if spec.timing.first_chunk == "zero_latency":  # nothing is committed before the first chunk
+        committed, valid = jnp.zeros_like(committed), jnp.zeros_like(valid)
     f = jnp.asarray(False)
     return Carry(env_state, obs, obs, committed, valid, jnp.asarray(True), f)
 
@@ -246,26 +244,38 @@ def run_cycle(
     A = env.action_dim
     k_pro, k_w, k_steps, k_reset = jax.random.split(key, 4)
 
-    # 1. prologue: a new episode holds while its first chunk is computed from s_0
-    alive0 = ~carry.finished
-    env_state, obs, alive, pro = _play(
-        env, carry.env_state, carry.obs, alive0 & carry.start,
-        carry.committed[:n_pre], jax.random.split(k_pro, n_pre),
-    )
-    alive = jnp.where(carry.start, alive, alive0)
-    decided = alive  # the decision is taken in a live episode
+    def decide(obs_rl, cur_committed, cur_valid):
+        """pi_rl chooses w from s_rl; the base policy denoises encode(s_{S_j}) from it."""
+        s_rl = rl_state(spec, carry.obs_b, cur_committed[:d], obs_rl)  # intermediate actions [d, A]
+        w = _choose_w(spec, agent, "base" if spec.residual else act_mode, s_rl, A, k_w)
+        guidance = None
+        if spec.rtc is not None:
+            prefix = rtc.prefix_weights(H, d, e, spec.rtc.schedule, spec.rtc.end)
+            guidance = rtc.Guidance(target=cur_committed, weights=prefix * cur_valid, beta=spec.rtc.beta)
+        context = policy.encode(carry.obs_b)
+        return s_rl, w, flow.denoise(policy, context, dsrl.to_chunk_noise(w, spec.noise, H, A), guidance)
 
-    # 2. decision: pi_rl chooses w from s_rl; the base policy denoises it
-    intermediate = carry.committed[:d]  # [d, A]
-    s_rl = rl_state(spec, carry.obs_b, intermediate, obs)
-    w = _choose_w(spec, agent, "base" if spec.residual else act_mode, s_rl, A, k_w)
-    context = policy.encode(carry.obs_b)
-    guidance = None
-    if spec.rtc is not None:
-        prefix = rtc.prefix_weights(H, d, e, spec.rtc.schedule, spec.rtc.end)
-        weights = prefix * carry.committed_valid
-        guidance = rtc.Guidance(target=carry.committed, weights=weights, beta=spec.rtc.beta)
-    chunk = flow.denoise(policy, context, dsrl.to_chunk_noise(w, spec.noise, H, A), guidance)  # [H, A]
+    def prologue(cur_committed):
+        """A new episode's first n_pre steps: the hold (or, zero-latency, the first chunk's prefix)."""
+        env_state, obs, alive, pro = _play(
+            env, carry.env_state, carry.obs, alive0 & carry.start,
+            cur_committed[:n_pre], jax.random.split(k_pro, n_pre),
+        )
+        return env_state, obs, jnp.where(carry.start, alive, alive0), pro
+
+    alive0 = ~carry.finished
+    if T.first_chunk == "hold":
+        # 1. prologue: a new episode holds while its first chunk is computed from s_0; 2. decision
+        env_state, obs, alive, pro = prologue(carry.committed)
+        s_rl, w, chunk = decide(obs, carry.committed, carry.committed_valid)
+        cur_committed = carry.committed
+    else:
+        # zero-latency first chunk: decided at s_0 and played from position 0 (its own prefix is
+        # what is committed); later cycles are the same as above since their prologue is empty
+        s_rl, w, chunk = decide(carry.obs, carry.committed, carry.committed_valid)
+        cur_committed = jnp.where(carry.start, chunk, carry.committed)
+        env_state, obs, alive, pro = prologue(cur_committed)
+    decided = alive  # the decision is taken in a live episode
 
     # what is committed for the next cycle's steps S_{j+1}, S_{j+1}+1, ... (absolute time)
     if T.mode == "async":
@@ -278,7 +288,7 @@ def run_cycle(
     #    the chunk is ready (pos < d), then the chunk, then (pos >= L) the next cycle's commitments
     pos = n_pre + jnp.arange(L)
     offset = 0 if T.mode == "async" else d
-    from_committed = carry.committed[jnp.clip(pos, 0, H - 1)]
+    from_committed = cur_committed[jnp.clip(pos, 0, H - 1)]
     from_chunk = chunk[jnp.clip(pos - offset, 0, H - 1)]
     from_next = committed[jnp.clip(pos - L, 0, H - 1)]
     actions = jnp.where((pos < d)[:, None], from_committed, jnp.where((pos < L)[:, None], from_chunk, from_next))
