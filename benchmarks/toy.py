@@ -30,6 +30,7 @@ def main() -> None:
     p.add_argument("--out", default="results/toy")
     p.add_argument("--delay-episodes", type=int, default=2048)
     p.add_argument("--workers", type=int, default=2, help="methods trained in parallel processes")
+    p.add_argument("--ray-address", default=None, help="run the methods on a Ray cluster (auto, ray://host:port, local)")
     args = p.parse_args()
     cfg = presets.get_preset("cpu_toy")
     if args.env_steps:
@@ -37,7 +38,7 @@ def main() -> None:
     if args.seeds:
         cfg = dataclasses.replace(cfg, seeds=tuple(args.seeds))
     t0 = time.time()
-    results = compare.run_methods(cfg, args.methods, Path(args.runs), workers=args.workers)
+    results = compare.run_methods(cfg, args.methods, Path(args.runs), workers=args.workers, ray_address=args.ray_address)
     by_delay = compare.base_success_by_delay(cfg, range(cfg.timing.e + 1), args.delay_episodes)
     summary = compare.summarise("toy", cfg, results, by_delay)
     summary["command"] = "python " + " ".join(sys.argv)

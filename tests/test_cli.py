@@ -49,3 +49,18 @@ def test_bad_input_gives_one_clear_error(tmp_path, args, fragment):
     assert proc.returncode == 2, proc.stderr
     assert fragment in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_compare_runs_methods_in_processes_and_on_ray(tmp_path):
+    import dataclasses
+
+    from arli import presets
+    from arli.experiments import compare
+
+    cfg = dataclasses.replace(presets.get_preset("debug_toy"), env_steps=200)
+    local = compare.run_methods(cfg, ["dsrl", "arli"], tmp_path / "local", workers=2)
+    ray = compare.run_methods(cfg, ["arli"], tmp_path / "ray", ray_address="local")
+    # same seeds, same CPU program: the same result wherever it ran
+    assert local["arli"]["curve"] == ray["arli"]["curve"]
+    summary = compare.summarise("toy", cfg, local, None)
+    assert set(summary["methods"]) == {"dsrl", "arli"} and summary["seeds"] == [0]

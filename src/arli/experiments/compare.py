@@ -50,11 +50,14 @@ def _finetune_one(cfg: presets.FinetuneConfig, run_dir: str, resume: bool, progr
 
 
 def run_methods(
-    cfg: presets.FinetuneConfig, methods, out_dir: Path, resume: bool = True, progress: bool = True, workers: int = 1
+    cfg: presets.FinetuneConfig, methods, out_dir: Path, resume: bool = True, progress: bool = True, workers: int = 1,
+    ray_address: str | None = None,
 ) -> dict:
     """Finetune every method (all seeds batched) under `out_dir/<method>`; returns their summaries.
 
-    With `workers > 1` methods run in that many local processes (one XLA CPU client each).
+    With `workers > 1` methods run in that many local processes (one XLA CPU client each); with
+    `ray_address` ("auto", "ray://host:port", or "local" for a local Ray) they run as Ray tasks,
+    one CPU per method (`out_dir` must then be on a file system the workers share).
     """
     configs = {m: dataclasses.replace(cfg, method=m) for m in methods}
     results = {}
@@ -63,6 +66,16 @@ def run_methods(
         f = results[m]["final_success"]
         print(f"  {m:<13} final success {np.mean(f):.3f} ± {stderr(f):.3f}  (base {np.mean(results[m]['base_success']):.3f})", flush=True)
 
+    if ray_address is not None:
+        import ray
+
+        ray.init(address=None if ray_address == "local" else ray_address, ignore_reinit_error=True)
+        task = ray.remote(num_cpus=1)(_finetune_one)
+        refs = {m: task.remote(c, str(Path(out_dir).resolve() / m), resume, False) for m, c in configs.items()}
+        for m, ref in refs.items():
+            results[m] = ray.get(ref)
+            report(m)
+        return results
     if workers <= 1:
         for m, c in configs.items():
             results[m] = _finetune_one(c, str(out_dir / m), resume, progress)
