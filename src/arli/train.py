@@ -207,11 +207,16 @@ def finetune(cfg: presets.FinetuneConfig, run_dir: str | Path, resume: bool = Fa
         "env_steps": int(history[-1]["env_steps_mean"]),
         "final_success": history[-1]["eval/success"],
         "base_success": history[0]["eval/base_success"],
-        "curve": [[h["env_steps_mean"], float(np.mean(h["eval/success"]))] for h in history],
+        "curve": [[h["env_steps_mean"], float(np.mean(h["eval/success"])), _stderr(h["eval/success"])] for h in history],
         "wall_s": time.time() - t0,
     }
     checkpoint.write_json(run_dir / "summary.json", summary)
     return summary
+
+
+def _stderr(x) -> float:
+    x = np.asarray(x, float)
+    return float(x.std(ddof=1) / np.sqrt(len(x))) if len(x) > 1 else 0.0
 
 
 def _record(iteration: int, ts: TrainState, metrics: dict[str, Any]) -> dict[str, Any]:

@@ -24,8 +24,8 @@ def machine() -> str:
 
 
 def stderr(x) -> float:
-    x = np.asarray(x, float)
-    return float(x.std(ddof=1) / np.sqrt(len(x))) if len(x) > 1 else 0.0
+    """Standard error of the mean over seeds (0 for one seed)."""
+    return train._stderr(x)
 
 
 def base_success_by_delay(cfg: presets.FinetuneConfig, delays, num_episodes: int, seed: int = 0) -> dict:

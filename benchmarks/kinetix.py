@@ -1,0 +1,66 @@
+"""Kinetix finetuning experiment (paper section 4.1): methods x seeds per task -> results/kinetix/finetune/.
+
+    python benchmarks/kinetix.py [--preset cpu_kinetix] [--tasks l/mjc_swimmer ...] [--methods ...]
+                                 [--env-steps N] [--seeds 0 1 2] [--workers 2] [--ray-address auto]
+
+d = 4, d_rl = 1, e = 4, H = 8; evaluation over the preset's eval_episodes (50, as the paper) with
+pi_rl's mean noise. Writes summary.json (schema in the README) and one plot per task; runs go to
+runs/bench_kinetix/<preset>/<task>/<method>/ and resume when interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from arli import checkpoint, presets
+from arli.experiments import compare
+
+METHODS = ("dsrl", "dsrl_rtc", "arli", "arli_rtc", "residual")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--preset", default="cpu_kinetix")
+    p.add_argument("--tasks", nargs="+", default=["l/mjc_swimmer", "l/mjc_walker", "l/car_launch"])
+    p.add_argument("--methods", nargs="+", default=list(METHODS))
+    p.add_argument("--env-steps", type=int, default=None)
+    p.add_argument("--seeds", type=int, nargs="+", default=None)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--ray-address", default=None)
+    p.add_argument("--out", default="results/kinetix/finetune")
+    args = p.parse_args()
+    cfg = presets.get_preset(args.preset)
+    if args.env_steps:
+        cfg = dataclasses.replace(cfg, env_steps=args.env_steps)
+    if args.seeds:
+        cfg = dataclasses.replace(cfg, seeds=tuple(args.seeds))
+    t0 = time.time()
+    summary = {"benchmark": "kinetix", "preset": args.preset, "command": "python " + " ".join(sys.argv),
+               "machine": compare.machine(), "seeds": list(cfg.seeds), "env_steps": cfg.env_steps,
+               "d": cfg.timing.d, "d_rl": cfg.timing.d_rl, "tasks": {}}
+    out = Path(args.out)
+    for task in args.tasks:
+        tcfg = dataclasses.replace(cfg, env=f"kinetix/{task}")
+        runs = Path("runs/bench_kinetix") / args.preset / task.replace("/", "_")
+        results = compare.run_methods(tcfg, args.methods, runs, workers=args.workers, ray_address=args.ray_address)
+        s = compare.summarise("kinetix", tcfg, results, None)
+        summary["tasks"][task] = {
+            "base_success": float(np.mean([r["base_success"] for r in s["methods"].values()])),
+            "methods": {m: {k: r[k] for k in ("final_success_mean", "final_success_stderr", "final_success_per_seed", "curve")}
+                        for m, r in s["methods"].items()},
+        }
+        compare.plot(s, out / f"{task.replace('/', '_')}.png", f"{task} ({args.preset})")
+        summary["wall_s"] = time.time() - t0
+        checkpoint.write_json(out / "summary.json", summary)
+        print(compare.table(s), flush=True)
+    print(f"wrote {out}/summary.json ({time.time() - t0:.0f} s)")
+
+
+if __name__ == "__main__":
+    main()
