@@ -9,6 +9,7 @@ episodes per point; the CPU default here is 512 (stated in the file).
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -19,11 +20,23 @@ from arli.experiments.compare import base_success_by_delay, machine
 from arli.rollout.simulate import RTCConfig
 
 
+def _from_pretrain(pretrain_dir: Path, level: str, shipped: Path, episodes: int):
+    """The success table `arli pretrain` measured for the same policy file and episode count, if any."""
+    d = pretrain_dir / level.replace("/", "_").replace(".json", "")
+    f, policy = d / "base_success_by_delay.json", d / "policy.msgpack"
+    if not (f.exists() and policy.exists()) or policy.read_bytes() != shipped.read_bytes():
+        return None
+    rec = json.loads(f.read_text())
+    return rec["success"] if rec.get("episodes") == episodes else None
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--levels", nargs="+", default=["l/mjc_swimmer", "l/mjc_walker", "l/car_launch"])
     p.add_argument("--episodes", type=int, default=512)
     p.add_argument("--out", default="results/kinetix/base")
+    p.add_argument("--pretrain-dir", default="runs/pretrain",
+                   help="reuse `arli pretrain`'s measurement when it evaluated this very policy with as many episodes")
     args = p.parse_args()
     out = {"benchmark": "kinetix_base", "command": "python " + " ".join(sys.argv), "machine": machine(),
            "episodes": args.episodes, "e": 4, "H": 8, "noise": "repeated N(0, I)", "levels": {}, "missing": []}
@@ -35,7 +48,10 @@ def main() -> None:
             out["missing"].append({"level": level, "reason": str(err)})
             continue
         cfg = presets.FinetuneConfig(env=env, rtc=RTCConfig("exp", 5.0))
-        out["levels"][level] = {"policy": path.name, "success": base_success_by_delay(cfg, range(5), args.episodes)}
+        success = _from_pretrain(Path(args.pretrain_dir), level, path, args.episodes)
+        if success is None:
+            success = base_success_by_delay(cfg, range(5), args.episodes)
+        out["levels"][level] = {"policy": path.name, "success": success}
         print(level, out["levels"][level]["success"], flush=True)
     outdir = Path(args.out)
     checkpoint.write_json(outdir / "summary.json", out)

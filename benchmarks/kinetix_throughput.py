@@ -128,7 +128,7 @@ def main() -> None:
         r["env_steps_vs_raw_env"] = r["env_steps_per_s"] / raw
         out["presets"][name] = r
         print(name, {k: round(v, 3) if isinstance(v, float) else v for k, v in r.items()}, flush=True)
-    checkpoint.write_json(Path(args.out), out)
+        checkpoint.write_json(Path(args.out), out)  # after every preset: a cut-short run keeps its results
     print(f"wrote {args.out}")
 
 

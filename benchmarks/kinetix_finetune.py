@@ -1,6 +1,6 @@
 """Kinetix finetuning experiment (paper section 4.1): methods x seeds per task -> results/kinetix/finetune/.
 
-    python benchmarks/kinetix.py [--preset cpu_kinetix] [--tasks l/mjc_swimmer ...] [--methods ...]
+    python benchmarks/kinetix_finetune.py [--preset cpu_kinetix] [--tasks l/mjc_swimmer ...] [--methods ...]
                                  [--env-steps N] [--seeds 0 1 2] [--workers 2] [--ray-address auto]
 
 d = 4, d_rl = 1, e = 4, H = 8; evaluation over the preset's eval_episodes (50, as the paper) with
