@@ -107,6 +107,9 @@ def main() -> None:
     p.add_argument("--iters", type=int, default=4)
     p.add_argument("--base-policy", default=None)
     p.add_argument("--out", default="results/kinetix/throughput.json")
+    p.add_argument("--buffer-capacity", type=int, default=100_000,
+                   help="replay capacity for the measurement (the paper preset's 1M rows of 1382-dim states "
+                        "need ~11 GB; capacity does not change the per-step work)")
     args = p.parse_args()
     env_name = f"kinetix/{args.level}"
     env = registry.make_env(env_name)
@@ -117,9 +120,10 @@ def main() -> None:
     raw = raw_env_throughput(env)
     peak = matmul_flops_per_s()
     out = {"benchmark": "kinetix_throughput", "command": "python " + " ".join(sys.argv), "machine": machine(),
-           "level": args.level, "method": args.method, "raw_env_steps_per_s": raw, "matmul_flops_per_s": peak, "presets": {}}
+           "level": args.level, "method": args.method, "buffer_capacity": args.buffer_capacity, "raw_env_steps_per_s": raw, "matmul_flops_per_s": peak, "presets": {}}
     for name in args.presets:
-        cfg = dataclasses.replace(presets.get_preset(name), env=env_name, method=args.method)
+        cfg = dataclasses.replace(presets.get_preset(name), env=env_name, method=args.method,
+                                  buffer_capacity=args.buffer_capacity)
         r = loop_throughput(cfg, env, policy, args.iters)
         flops = update_flops(cfg, r["obs_dim"], r["w_dim"])
         r["update_flops"] = flops
