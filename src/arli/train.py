@@ -160,7 +160,7 @@ def finetune(cfg: presets.FinetuneConfig, run_dir: str | Path, resume: bool = Fa
         checkpoint.write_json(run_dir / "config.json", checkpoint.config_record(cfg))
         history = checkpoint.read_jsonl(metrics_path, max_iteration=done_iters)
     else:
-        if resume:
+        if resume and run_dir.exists():
             print(f"no checkpoint in {run_dir}; starting a new run")
         elif ckpt_path.exists():
             raise ConfigError(f"{run_dir} already holds a run; pass --resume to continue it or choose another --run-dir")
