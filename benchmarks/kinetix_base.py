@@ -16,6 +16,7 @@ from pathlib import Path
 
 from arli import checkpoint, presets
 from arli.envs.registry import base_policy_path
+from arli.experiments import plots
 from arli.experiments.compare import base_success_by_delay, machine
 from arli.rollout.simulate import RTCConfig
 
@@ -66,14 +67,9 @@ def main() -> None:
         ds = sorted(r["success"], key=int)
         for k in ("sync", "async", "rtc"):
             ax.plot([int(d) for d in ds], [r["success"][d][k] for d in ds], "o-", label=k)
-        ax.set_title(level)
-        ax.set_xlabel("inference delay d")
-        ax.set_ylabel("base success")
         ax.set_ylim(0, 1)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(outdir / "summary.png", dpi=120)
+        plots.style(ax, "inference delay d", "base success", level)
+    plots.save(fig, outdir / "summary.png")
     print(f"wrote {outdir}/summary.json")
 
 

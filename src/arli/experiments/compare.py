@@ -13,6 +13,7 @@ import numpy as np
 
 from arli import checkpoint, presets, train
 from arli.envs import registry
+from arli.experiments import plots
 from arli.rollout import simulate as sim
 
 
@@ -138,25 +139,15 @@ def plot(summary: dict, path: Path, title: str) -> None:
     for m, r in summary["methods"].items():
         c = np.asarray(r["curve"], float)
         ax.plot(c[:, 0], c[:, 1], label=m, lw=2 if m.startswith("arli") else 1.3)
-    ax.set_xlabel("environment steps")
-    ax.set_ylabel("success rate")
-    ax.set_title(f"{title}: d={summary['d']}, d_rl={summary['d_rl']}, {len(summary['seeds'])} seeds")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    plots.style(ax, "environment steps", "success rate",
+                f"{title}: d={summary['d']}, d_rl={summary['d_rl']}, {len(summary['seeds'])} seeds")
     if has_delay:
         ax = axes[0, 1]
         delays = sorted(summary["base_success_by_delay"], key=int)
         for k in ("async", "rtc", "sync"):
             ax.plot([int(d) for d in delays], [summary["base_success_by_delay"][d][k] for d in delays], "o-", label=k)
-        ax.set_xlabel("inference delay d (steps)")
-        ax.set_ylabel("base policy success")
-        ax.set_title("base policy under delay")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+        plots.style(ax, "inference delay d (steps)", "base policy success", "base policy under delay")
+    plots.save(fig, path)
 
 
 def write_summary(summary: dict, out_dir: Path, title: str) -> None:

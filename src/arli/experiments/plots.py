@@ -9,6 +9,26 @@ import numpy as np
 from arli import checkpoint
 
 
+def style(ax, xlabel: str, ylabel: str, title: str | None = None) -> None:
+    """The house look of a success plot: labels, optional title, light grid, small legend."""
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    if title:
+        ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+
+
+def save(fig, path: Path) -> None:
+    """Lay out, write a PNG (creating its folder) and close the figure."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def plot_runs(run_dirs: list[Path], out: Path) -> None:
     """Mean eval success vs environment steps for each run directory (one line each, ± stderr band)."""
     import matplotlib
@@ -27,11 +47,5 @@ def plot_runs(run_dirs: list[Path], out: Path) -> None:
         se = y.std(1, ddof=1) / np.sqrt(y.shape[1]) if y.shape[1] > 1 else np.zeros_like(m)
         ax.plot(x, m, label=d.name)
         ax.fill_between(x, m - se, m + se, alpha=0.2)
-    ax.set_xlabel("environment steps")
-    ax.set_ylabel("success rate")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=120)
-    plt.close(fig)
+    style(ax, "environment steps", "success rate")
+    save(fig, out)
