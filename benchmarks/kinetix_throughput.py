@@ -6,8 +6,8 @@ Writes results/kinetix/throughput.json. Per preset: environment steps/s and SAC 
 of the jitted training block (rollout + updates, all seeds batched), compile excluded; the raw
 `scan(vmap(step))` throughput of the same level in the same run; XLA's FLOP count of one update
 and the matmul FLOP/s this CPU reaches, giving the update rate a pure-FLOP bound would allow.
-Throughput does not depend on the policy's weights, so a freshly initialised base policy of the
-right shape stands in when no trained one is given.
+The base policy is the level's shipped one unless --base-policy names another; its file also
+carries the varying observation features the CPU preset keeps for pi_rl.
 """
 
 from __future__ import annotations
@@ -20,13 +20,11 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-from flax import nnx
 
 from arli import checkpoint, presets, train
 from arli.agents import sac
 from arli.envs import registry
 from arli.experiments.compare import machine
-from arli.policies import flow
 
 
 def timed(fn, *args, repeats=3):
@@ -78,8 +76,8 @@ def update_flops(cfg, obs_dim, w_dim) -> float:
     return float(cost["flops"])
 
 
-def loop_throughput(cfg, env, policy, iters: int) -> dict:
-    spec = train.rollout_spec(cfg)
+def loop_throughput(cfg, iters: int) -> dict:
+    env, spec, policy = train.setup(cfg)
     num_updates = cfg.sac.utd * cfg.num_envs
     _, train_j, _ = train._block_fns(env, spec, num_updates, 1)
     ts = jax.vmap(lambda s: train.init_state(cfg, env, spec, s))(jnp.asarray(cfg.seeds))
@@ -93,7 +91,7 @@ def loop_throughput(cfg, env, policy, iters: int) -> dict:
     steps = iters * cfg.num_envs * spec.timing.cycle_length * seeds
     return {
         "seeds": seeds, "num_envs": cfg.num_envs, "utd": cfg.sac.utd, "num_critics": cfg.sac.num_critics,
-        "iterations_timed": iters, "first_call_s": compile_s,
+        "rl_obs": cfg.rl_obs, "iterations_timed": iters, "first_call_s": compile_s,
         "env_steps_per_s": steps / dt, "updates_per_s": iters * num_updates * seeds / dt,
         "obs_dim": spec.rl_state_dim(env.obs_dim, env.action_dim), "w_dim": spec.w_dim(env.action_dim),
     }
@@ -112,19 +110,14 @@ def main() -> None:
                         "need ~11 GB; capacity does not change the per-step work)")
     args = p.parse_args()
     env_name = f"kinetix/{args.level}"
-    env = registry.make_env(env_name)
-    if args.base_policy:
-        policy, _ = flow.load_policy(args.base_policy)
-    else:
-        policy = flow.FlowPolicy(flow.FlowPolicyConfig(obs_dim=env.obs_dim, action_dim=env.action_dim, H=8), rngs=nnx.Rngs(0))
-    raw = raw_env_throughput(env)
+    raw = raw_env_throughput(registry.make_env(env_name))
     peak = matmul_flops_per_s()
     out = {"benchmark": "kinetix_throughput", "command": "python " + " ".join(sys.argv), "machine": machine(),
            "level": args.level, "method": args.method, "buffer_capacity": args.buffer_capacity, "raw_env_steps_per_s": raw, "matmul_flops_per_s": peak, "presets": {}}
     for name in args.presets:
         cfg = dataclasses.replace(presets.get_preset(name), env=env_name, method=args.method,
-                                  buffer_capacity=args.buffer_capacity)
-        r = loop_throughput(cfg, env, policy, args.iters)
+                                  buffer_capacity=args.buffer_capacity, base_policy=args.base_policy)
+        r = loop_throughput(cfg, args.iters)
         flops = update_flops(cfg, r["obs_dim"], r["w_dim"])
         r["update_flops"] = flops
         r["flop_limit_updates_per_s"] = peak / flops

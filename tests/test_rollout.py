@@ -132,3 +132,39 @@ def test_evaluate_counts_each_episode_once():
     env = TraceEnv(max_steps=12, action_dim=1)
     rate = jax.jit(lambda p, k: sim.evaluate(env, spec, p, None, "base", k, 5))(policy, jax.random.PRNGKey(0))
     assert float(rate) == 0.0
+
+
+def test_rl_features_prune_what_pi_rl_sees_but_not_the_base_policy():
+    import dataclasses
+
+    @dataclasses.dataclass(frozen=True)
+    class PaddedTrace(TraceEnv):
+        """obs = [7, t, 3, 2t]: two constant slots around the trace."""
+
+        obs_dim: int = 4
+
+        def _pad(self, o):
+            return jnp.stack([jnp.float32(7), o[0], jnp.float32(3), 2 * o[0]])
+
+        def reset(self, key):
+            s, o = super().reset(key)
+            return s, self._pad(o)
+
+        def step(self, s, a, k):
+            s, o, r, done, info = super().step(s, a, k)
+            return s, self._pad(o), r, done, info
+
+    timing = Timing(8, 4, 4, 1)
+    env = PaddedTrace(max_steps=30)
+    spec = sim.RolloutSpec(timing=timing, rl_state="full", noise=NoiseConfig("full"), rl_features=(1, 3))
+    assert spec.rl_state_dim(4, 2) == 2 + 4 * 2 + 2
+    _, outs = run_episode(env, spec, 5)
+    for j, (trans, _, _) in enumerate(outs[:4]):
+        s_rl = trans["obs"]
+        b, r = schedule.backbone_obs_step(timing, j), schedule.rl_obs_step(timing, j)
+        assert s_rl.shape == (12,)
+        np.testing.assert_array_equal(s_rl[:2], [b, 2 * b])
+        np.testing.assert_array_equal(s_rl[-2:], [r, 2 * r])
+    with pytest.raises(ConfigError, match="rl_features"):
+        sim.RolloutSpec(rl_features=(0, 4)).rl_state_dim(4, 2)
+    assert sim.RolloutSpec(residual=True, rl_features=(1,)).rl_state_dim(4, 2) == 3

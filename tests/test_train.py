@@ -109,3 +109,23 @@ def test_unknown_preset_and_method():
         presets.get_preset("nope")
     with pytest.raises(ConfigError, match="choose one of"):
         train.rollout_spec(dataclasses.replace(CFG, method="nope"))
+
+
+def test_varying_observation_features_come_from_the_base_policy_file(tmp_path):
+    from arli.policies import flow
+    from arli.pretrain.demos import varying_features
+
+    obs = np.array([[7.0, 0.0, -4.8, 1.0], [7.0, 1.0, -4.8, 1.0], [7.0, 2.0, -4.8, 1.5]], np.float32)
+    assert varying_features(obs) == [1, 3]
+    env = ToyEnv()
+    policy, meta = train.load_base_policy(CFG, env)
+    cfg = dataclasses.replace(CFG, rl_obs="varying")
+    with pytest.raises(ConfigError, match="obs_varying_features"):
+        train.rollout_spec(cfg, meta)
+    path = tmp_path / "toy_pruned.msgpack"
+    flow.save_policy(path, policy, {**meta, "obs_varying_features": [0, 2]})
+    cfg = dataclasses.replace(cfg, base_policy=str(path))
+    _, spec, _ = train.setup(cfg)
+    assert spec.rl_features == (0, 2)
+    ts = train.init_state(cfg, env, spec, 0)
+    assert ts.buffer.data["obs"].shape[-1] == spec.rl_state_dim(env.obs_dim, env.action_dim) < train.rollout_spec(CFG).rl_state_dim(env.obs_dim, env.action_dim)

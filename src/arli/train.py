@@ -48,15 +48,38 @@ RESUMABLE_CHANGES = ("env_steps",)
 """Config fields a resumed run may change (extending its budget); everything else must match."""
 
 
-def rollout_spec(cfg: presets.FinetuneConfig) -> sim.RolloutSpec:
-    """The static rollout description of a config's method."""
+def rollout_spec(cfg: presets.FinetuneConfig, policy_meta: dict | None = None) -> sim.RolloutSpec:
+    """The static rollout description of a config's method (`policy_meta`: the base policy's file
+    metadata, which holds the varying observation features `rl_obs="varying"` keeps)."""
     m = get_method(cfg.method)
     timing = dataclasses.replace(cfg.timing, mode=m.mode)
     return sim.RolloutSpec(
         timing=timing, rl_state=m.rl_state, rtc=cfg.rtc if m.rtc else None, noise=cfg.noise,
         reward=cfg.reward, gamma=cfg.residual_gamma if m.residual else cfg.gamma,
-        b_w=sac_config(cfg).b_w, residual=m.residual,
+        b_w=sac_config(cfg).b_w, residual=m.residual, rl_features=rl_features(cfg, policy_meta),
     )
+
+
+def rl_features(cfg: presets.FinetuneConfig, policy_meta: dict | None) -> tuple[int, ...] | None:
+    """Observation indices pi_rl sees: None (all) or the base policy's recorded varying features."""
+    if cfg.rl_obs == "all":
+        return None
+    if cfg.rl_obs != "varying":
+        raise ConfigError(f"rl_obs must be 'all' or 'varying', got {cfg.rl_obs!r}")
+    features = (policy_meta or {}).get("obs_varying_features")
+    if not features:
+        raise ConfigError(
+            f"rl_obs='varying' needs the base policy's 'obs_varying_features' metadata, which "
+            f"{cfg.base_policy or cfg.env!r} lacks; rebuild it with `arli pretrain` or pass --rl-obs all"
+        )
+    return tuple(int(i) for i in features)
+
+
+def setup(cfg: presets.FinetuneConfig) -> tuple[Env, sim.RolloutSpec, flow.FlowPolicy]:
+    """Environment, rollout spec and frozen base policy of a config."""
+    env = registry.make_env(cfg.env)
+    policy, meta = load_base_policy(cfg, env)
+    return env, rollout_spec(cfg, meta), policy
 
 
 def sac_config(cfg: presets.FinetuneConfig) -> sac.SACConfig:
@@ -144,9 +167,7 @@ def load_base_policy(cfg: presets.FinetuneConfig, env: Env) -> tuple[flow.FlowPo
 def finetune(cfg: presets.FinetuneConfig, run_dir: str | Path, resume: bool = False, progress: bool = True) -> dict:
     """Run (or resume) a finetuning run; returns the final summary (also in run_dir/summary.json)."""
     run_dir = Path(run_dir)
-    env = registry.make_env(cfg.env)
-    spec = rollout_spec(cfg)
-    policy, _ = load_base_policy(cfg, env)
+    env, spec, policy = setup(cfg)
     num_updates = sac_config(cfg).utd * cfg.num_envs * spec.transitions_per_cycle
     warm_j, train_j, eval_j = _block_fns(env, spec, num_updates, cfg.eval_episodes)
     seeds = jnp.asarray(cfg.seeds, jnp.int32)
@@ -239,9 +260,7 @@ def evaluate_run(run_dir: str | Path, episodes: int) -> dict:
     if not cfg_path.exists():
         raise FileNotFoundError(f"{run_dir} has no config.json; is it a finetuning run directory?")
     cfg = presets.config_from_dict(json.loads(cfg_path.read_text())["config"])
-    env = registry.make_env(cfg.env)
-    spec = rollout_spec(cfg)
-    policy, _ = load_base_policy(cfg, env)
+    env, spec, policy = setup(cfg)
     seeds = jnp.asarray(cfg.seeds, jnp.int32)
     template = jax.vmap(lambda s: init_state(cfg, env, spec, s))(seeds)
     ts, meta = checkpoint.load(run_dir / "checkpoint.msgpack", template, config=cfg)

@@ -214,3 +214,13 @@ def _main() -> None:
 
 if __name__ == "__main__":
     _main()
+
+
+def varying_features(obs: np.ndarray) -> list[int]:
+    """Indices of the observation features that take more than one value in `obs` [N, O].
+
+    A fixed level's symbolic observation holds many entries that never change (padding slots,
+    static geometry); the CPU presets drop them from pi_rl's input (DESIGN.md section 10).
+    """
+    obs = np.asarray(obs)
+    return np.nonzero((obs != obs[:1]).any(axis=0))[0].tolist()

@@ -91,6 +91,7 @@ def pretrain(cfg: PretrainConfig) -> Path:
             "expert_env_steps": expert_meta.get("env_steps"), "demo_samples": int(data["obs"].shape[0]),
             "demo_expert_success": demo_stats.get("expert_success_rate"), "env_action_noise": cfg.env_action_noise,
             "bc_epochs": cfg.bc_epochs, "bc_loss": [float(x) for x in losses], "seed": cfg.seed,
+            "obs_varying_features": demos_mod.varying_features(data["obs"]),
             "pipeline_wall_s": time.time() - t0,
         }
         flow.save_policy(policy_path, policy, meta)

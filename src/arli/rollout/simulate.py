@@ -70,6 +70,9 @@ class RolloutSpec:
     residual: bool = False
     """Residual RL (DESIGN section 6): the base policy samples N(0, I) noise and pi_rl adds
     a_res = b_w tanh(.) to every executed action, acting on (s_t, a_t) each step."""
+    rl_features: tuple[int, ...] | None = None
+    """Observation indices pi_rl and the critic see (None: all). The base policy always gets the
+    whole observation; see `arli.envs.base.varying_features` for pruning constant features."""
 
     def __post_init__(self):
         if self.rtc is not None and self.timing.mode != "async":
@@ -77,8 +80,16 @@ class RolloutSpec:
         if self.rl_state not in ("naive", "actions", "state", "full"):
             raise ConfigError(f"rl_state must be naive|actions|state|full, got {self.rl_state!r}")
 
+    def rl_obs(self, obs: jax.Array) -> jax.Array:
+        """The part of an observation pi_rl and the critic see."""
+        return obs if self.rl_features is None else obs[..., jnp.asarray(self.rl_features)]
+
     def rl_state_dim(self, obs_dim: int, action_dim: int) -> int:
         """Size of the flat s_rl vector (residual RL: (s_t, a_t))."""
+        if self.rl_features is not None:
+            if not self.rl_features or max(self.rl_features) >= obs_dim or min(self.rl_features) < 0:
+                raise ConfigError(f"rl_features must be non-empty indices into the {obs_dim} observation features")
+            obs_dim = len(self.rl_features)
         if self.residual:
             return obs_dim + action_dim
         n = obs_dim
@@ -122,11 +133,11 @@ def make_transition(obs, actions, rewards, masks, discounts, next_obs) -> Transi
 
 def rl_state(spec: RolloutSpec, obs_b: jax.Array, intermediate: jax.Array, obs_rl: jax.Array) -> jax.Array:
     """s_rl for the chosen variant: concat of s_{t-d}, flattened a_{t-d:t}, s_{t-d_rl}."""
-    parts = [obs_b]
+    parts = [spec.rl_obs(obs_b)]
     if spec.rl_state in ("actions", "full"):
         parts.append(intermediate.reshape(-1))
     if spec.rl_state in ("state", "full"):
-        parts.append(obs_rl)
+        parts.append(spec.rl_obs(obs_rl))
     return jnp.concatenate(parts).astype(jnp.float32)
 
 
@@ -197,7 +208,7 @@ def _play_residual(env, spec, agent, act_mode, env_state, obs, alive, base_actio
         s, o, alive = c
         a, a_next, k = xs
         k_act, k_env = jax.random.split(k)
-        x = jnp.concatenate([o, a])
+        x = jnp.concatenate([spec.rl_obs(o), a])
         if act_mode == "policy":
             a_res = sac.sample_actions(agent, x, k_act)
         elif act_mode == "mean":
@@ -214,7 +225,7 @@ def _play_residual(env, spec, agent, act_mode, env_state, obs, alive, base_actio
         reward = jnp.where(success, 0.0, jnp.where(terminal, -1.0 / (1.0 - spec.gamma), -1.0))
         trans = make_transition(
             obs=x, actions=a_res, rewards=jnp.float32(reward), masks=jnp.where(terminal, 0.0, 1.0),
-            discounts=jnp.float32(spec.gamma), next_obs=jnp.concatenate([o_next, a_next]),
+            discounts=jnp.float32(spec.gamma), next_obs=jnp.concatenate([spec.rl_obs(o_next), a_next]),
         )
         out = dict(reward=jnp.where(alive, r, 0.0), success=success, truncated=truncated,
                    done=alive & done, stepped=alive, obs=o_next)
