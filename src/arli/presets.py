@@ -79,11 +79,13 @@ PRESETS: dict[str, FinetuneConfig] = {
         warmup_transitions=500, eval_every=20_000, eval_episodes=50,
     ),
     # Kinetix on 2 CPU cores: the paper's networks and timing with 2 critics, UTD 2 and 8 envs per
-    # seed (gradient steps per env step 0.5 instead of 5), and pi_rl sees only the observation features
-    # that vary over the base policy's demonstrations; reported beside paper_kinetix, never for it.
+    # seed (gradient steps per env step 0.5 instead of 5; residual RL: 2 critics, 1 instead of 4),
+    # and pi_rl sees only the observation features that vary over the base policy's demonstrations;
+    # reported beside paper_kinetix, never for it.
     "cpu_kinetix": FinetuneConfig(
         env="kinetix/l/mjc_swimmer", timing=Timing(H=8, e=4, d=4, d_rl=1), noise=dsrl.PAPER_KINETIX_NOISE,
         rtc=RTCConfig("exp", 5.0), sac=dataclasses.replace(dsrl.PAPER_KINETIX_SAC, num_critics=2, utd=2),
+        residual_sac=dataclasses.replace(residual.PAPER_KINETIX_RESIDUAL_SAC, num_critics=2, utd=1),
         rl_obs="varying", gamma=0.999, num_envs=8, env_steps=200_000, warmup_transitions=512,
         eval_every=10_000, eval_episodes=50, buffer_capacity=100_000, seeds=(0, 1, 2),
     ),
