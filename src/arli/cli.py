@@ -6,7 +6,7 @@ import dataclasses
 import json
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import tyro
 
@@ -160,26 +160,40 @@ def _plot(a: Plot) -> None:
     print(f"wrote {a.out}")
 
 
+DEMO_TASKS = {"kinetix": "cpu_kinetix", "toy": "cpu_toy"}
+"""Demo task -> the preset it runs (kinetix: the shipped l/mjc_swimmer base policy)."""
+
+
 @dataclasses.dataclass(frozen=True)
 class Demo:
-    """The embedded default: ARLI vs naive asynchronous DSRL on the toy task (a few minutes on a CPU)."""
+    """The embedded default: ARLI vs naive asynchronous DSRL on kinetix/l/mjc_swimmer (or the toy task)."""
 
-    out_dir: str = "runs/demo"
-    """Where runs, summary.json and summary.png go."""
-    env_steps: int = 20_000
-    """Environment steps per seed."""
+    task: Literal["kinetix", "toy"] = "kinetix"
+    """`kinetix`: the shipped mjc_swimmer base policy, preset cpu_kinetix; `toy`: preset cpu_toy."""
+    out_dir: str | None = None
+    """Where runs, summary.json and summary.png go (default runs/demo/<task>)."""
+    env_steps: int | None = None
+    """Environment steps per seed (default: DEMO_ENV_STEPS of the task)."""
+    seeds: tuple[int, ...] | None = None
+    """Seeds, batched into one program (default: the preset's)."""
+
+
+DEMO_ENV_STEPS = {"kinetix": 12_000, "toy": 20_000}
+DEMO_EVAL_EVERY = {"kinetix": 4_000, "toy": 4_000}
 
 
 def _demo(a: Demo) -> None:
-    import dataclasses as dc
-
     from arli import presets
 
-    cfg = dc.replace(presets.get_preset("cpu_toy"), env_steps=a.env_steps)
-    print(f"arli demo: finetuning a shipped toy base policy at d={cfg.timing.d}, d_rl={cfg.timing.d_rl} "
-          f"with naive async DSRL and ARLI, {len(cfg.seeds)} seeds, {a.env_steps} env steps each")
-    _compare(["--preset", "cpu_toy", "--methods", "dsrl", "arli", "--out-dir", a.out_dir,
-              "--env-steps", str(a.env_steps)])
+    preset = DEMO_TASKS[a.task]
+    cfg = presets.get_preset(preset)
+    steps = a.env_steps or DEMO_ENV_STEPS[a.task]
+    seeds = a.seeds or cfg.seeds
+    out = a.out_dir or f"runs/demo/{a.task}"
+    print(f"arli demo: finetuning the shipped {cfg.env} base policy at d={cfg.timing.d}, d_rl={cfg.timing.d_rl} "
+          f"with naive async DSRL and ARLI, {len(seeds)} seeds, {steps} env steps each (preset {preset})")
+    _compare(["--preset", preset, "--methods", "dsrl", "arli", "--out-dir", out, "--env-steps", str(steps),
+              "--eval-every", str(DEMO_EVAL_EVERY[a.task]), "--seeds", *map(str, seeds)])
 
 
 @dataclasses.dataclass(frozen=True)

@@ -60,7 +60,8 @@ class DemoConfig:
 def rollout_expert(env, expert, num_envs: int, num_steps: int, seed: int, action_noise: float = 0.0) -> dict:
     """Time-major numpy rollout of `expert.mean_action` with auto-reset: obs [T, N, O], actions
     [T, N, A] (the clean clipped expert action), done / success [T, N] (done[t] ends the episode
-    after action t)."""
+    after action t). An env with `current_obs(state)` (`arli.envs.delayed.DelayedObs`) shows the
+    expert a delayed view, and the undelayed s_t is what is recorded."""
     low, high = float(getattr(env, "action_low", -1.0)), float(getattr(env, "action_high", 1.0))
 
     @jax.jit
@@ -76,8 +77,9 @@ def rollout_expert(env, expert, num_envs: int, num_steps: int, seed: int, action
             s2, o2, _, done, info = jax.vmap(env.step)(state, executed, jax.random.split(ks, num_envs))
             r_state, r_obs = jax.vmap(env.reset)(jax.random.split(kr, num_envs))
             sel = lambda x, y: jax.vmap(jnp.where)(done, x, y)
+            recorded = jax.vmap(env.current_obs)(state) if hasattr(env, "current_obs") else obs
             state = jax.tree_util.tree_map(sel, r_state, s2)
-            return (state, sel(r_obs, o2)), (obs, a, done, info["success"])
+            return (state, sel(r_obs, o2)), (recorded, a, done, info["success"])
 
         _, out = jax.lax.scan(body, (state, obs), jax.random.split(key, num_steps))
         return out

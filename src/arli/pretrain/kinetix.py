@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from arli import checkpoint
+from arli.envs.delayed import DelayedObs
 from arli.envs.kinetix import KinetixConfig, make_kinetix
 from arli.policies import flow
 from arli.pretrain import demos as demos_mod
@@ -37,6 +38,10 @@ class PretrainConfig:
     """Demonstration rollout and chunking (H = 8)."""
     env_action_noise: float = 0.1
     """Gaussian action noise in the env while collecting demonstrations (RTC pipeline: 0.1)."""
+    expert_obs_delay: int = 0
+    """k > 0: the expert acts on (s_{t-k}, a_{t-k:t}) (`arli.envs.delayed`) in training and while
+    demonstrating, so that its demonstrations' chunks stay valid under an inference delay up to k;
+    the demonstrations record the undelayed s_t. Stage outputs then go to <level>_k<k>/."""
     bc_epochs: int = 5
     """BC epochs (deliberately early, as ARLI's base policy)."""
     bc_hidden: int = 256
@@ -52,7 +57,14 @@ class PretrainConfig:
 
 
 def _level_dir(cfg: PretrainConfig) -> Path:
-    return Path(cfg.work_dir) / cfg.level.replace("/", "_").replace(".json", "")
+    name = cfg.level.replace("/", "_").replace(".json", "")
+    return Path(cfg.work_dir) / (f"{name}_k{cfg.expert_obs_delay}" if cfg.expert_obs_delay else name)
+
+
+def _expert_env(cfg: PretrainConfig, **kinetix):
+    """The level as the expert sees it (observation-delayed when `expert_obs_delay` > 0)."""
+    env = make_kinetix(KinetixConfig(level=cfg.level, **kinetix))
+    return DelayedObs(env, cfg.expert_obs_delay) if cfg.expert_obs_delay else env
 
 
 def pretrain(cfg: PretrainConfig) -> Path:
@@ -63,17 +75,18 @@ def pretrain(cfg: PretrainConfig) -> Path:
     expert_path, demos_path, policy_path = out / "expert.msgpack", out / "demos.npz", out / "policy.msgpack"
     t0 = time.time()
     if not expert_path.exists():
-        env = make_kinetix(KinetixConfig(level=cfg.level, dense_reward=True))
-        print(f"[1/3] PPO expert on {cfg.level}: {cfg.ppo.total_timesteps} steps")
+        env = _expert_env(cfg, dense_reward=True)
+        print(f"[1/3] PPO expert on {cfg.level} (observation delay {cfg.expert_obs_delay}): {cfg.ppo.total_timesteps} steps")
         model, history = ppo.train_ppo(env, cfg.ppo, cfg.seed, log_fn=ppo.jsonl_logger(str(expert_path) + ".jsonl"))
-        result = ppo.evaluate(make_kinetix(KinetixConfig(level=cfg.level)), model, 256, seed=cfg.seed + 1)
-        meta = {"env": {"level": cfg.level, "max_steps": 256}, "seed": cfg.seed, "env_steps": history["env_steps"][-1], **result}
+        result = ppo.evaluate(_expert_env(cfg), model, 256, seed=cfg.seed + 1)
+        meta = {"env": {"level": cfg.level, "max_steps": 256, "obs_delay": cfg.expert_obs_delay}, "seed": cfg.seed,
+                "env_steps": history["env_steps"][-1], **result}
         ppo.save_expert(expert_path, model, cfg.ppo, meta)
         print(json.dumps(result))
     expert, _, expert_meta = ppo.load_expert(expert_path)
     if not demos_path.exists():
         print("[2/3] demonstrations")
-        env = make_kinetix(KinetixConfig(level=cfg.level, action_noise=cfg.env_action_noise))
+        env = _expert_env(cfg, action_noise=cfg.env_action_noise)
         data, stats = demos_mod.collect_demos(env, expert, cfg.demos, cfg.seed)
         if stats["dataset_size"] == 0:
             raise RuntimeError(f"the expert in {expert_path} solved no episode; train it longer (--ppo.total-timesteps)")
@@ -90,7 +103,7 @@ def pretrain(cfg: PretrainConfig) -> Path:
             "env": f"kinetix/{cfg.level}", "expert": {k: v for k, v in expert_meta.items() if k.startswith("eval/")},
             "expert_env_steps": expert_meta.get("env_steps"), "demo_samples": int(data["obs"].shape[0]),
             "demo_expert_success": demo_stats.get("expert_success_rate"), "env_action_noise": cfg.env_action_noise,
-            "bc_epochs": cfg.bc_epochs, "bc_loss": [float(x) for x in losses], "seed": cfg.seed,
+            "expert_obs_delay": cfg.expert_obs_delay, "bc_epochs": cfg.bc_epochs, "bc_loss": [float(x) for x in losses], "seed": cfg.seed,
             "obs_varying_features": demos_mod.varying_features(data["obs"]),
             "pipeline_wall_s": time.time() - t0,
         }
@@ -107,7 +120,8 @@ def model_card(policy_path: Path, success_by_delay: dict, episodes: int) -> str:
     )
     return f"""# Base policy for {meta.get('env')}
 
-- Expert: PPO (2x256 tanh MLPs, dense distance reward on), {meta.get('expert_env_steps')} env steps;
+- Expert: PPO (2x256 tanh MLPs, dense distance reward on), {meta.get('expert_env_steps')} env steps, acting on
+  (s_(t-k), a_(t-k:t)) with observation delay k = {meta.get('expert_obs_delay', 0)};
   deterministic solve rate {meta.get('expert', {}).get('eval/solve_rate')} over 256 episodes (sparse reward).
 - Demonstrations: {meta.get('demo_samples')} chunks (H = 8) from successful expert episodes with Gaussian
   action noise {meta.get('env_action_noise')} in the env; expert success while collecting {meta.get('demo_expert_success')}.
