@@ -64,3 +64,47 @@ def test_compare_runs_methods_in_processes_and_on_ray(tmp_path):
     assert local["arli"]["curve"] == ray["arli"]["curve"]
     summary = compare.summarise("toy", cfg, local, None)
     assert set(summary["methods"]) == {"dsrl", "arli"} and summary["seeds"] == [0]
+
+
+def test_compare_workers_end_when_their_parent_is_killed(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import textwrap
+    import time
+
+    pid_file, script = tmp_path / "worker.pid", tmp_path / "parent.py"
+    script.write_text(textwrap.dedent(f"""
+        import concurrent.futures as cf, multiprocessing as mp, os, time
+        from arli.experiments.compare import _exit_with_parent
+
+        def work(path):
+            open(path, "w").write(str(os.getpid()))
+            time.sleep(120)
+
+        if __name__ == "__main__":
+            with cf.ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"), initializer=_exit_with_parent,
+                                        initargs=(os.getpid(),)) as pool:
+                pool.submit(work, {str(pid_file)!r}).result()
+    """))
+    parent = subprocess.Popen([sys.executable, str(script)])
+    deadline = time.time() + 60
+    while not pid_file.exists() and time.time() < deadline:
+        time.sleep(0.2)
+    worker = int(pid_file.read_text())
+    parent.send_signal(signal.SIGKILL)
+    parent.wait()
+
+    def alive(pid):
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
+        with open(f"/proc/{pid}/stat") as f:  # a zombie has ended
+            return f.read().split()[2] != "Z"
+
+    deadline = time.time() + 15
+    while alive(worker) and time.time() < deadline:
+        time.sleep(0.2)
+    assert not alive(worker)

@@ -6,6 +6,7 @@ import dataclasses
 import json
 import platform
 import sys
+import time
 from pathlib import Path
 
 import jax
@@ -44,6 +45,21 @@ def base_success_by_delay(cfg: presets.FinetuneConfig, delays, num_episodes: int
             row[name] = float(f(policy, jax.random.fold_in(jax.random.PRNGKey(seed), d)))
         out[str(d)] = row
     return out
+
+
+def _exit_with_parent(parent: int) -> None:
+    """Worker initializer: end this process when the parent is gone (killed, not just interrupted),
+    so that no orphan keeps training; runs resume from their last checkpoint."""
+    import os
+    import threading
+
+    def watch():
+        while True:
+            time.sleep(2.0)
+            if os.getppid() != parent:
+                os._exit(1)
+
+    threading.Thread(target=watch, daemon=True).start()
 
 
 def _finetune_one(cfg: presets.FinetuneConfig, run_dir: str, resume: bool, progress: bool) -> dict:
@@ -85,7 +101,10 @@ def run_methods(
     import concurrent.futures as cf
     import multiprocessing as mp
 
-    with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+    import os
+
+    with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_exit_with_parent,
+                                initargs=(os.getpid(),)) as pool:
         futures = {pool.submit(_finetune_one, c, str(out_dir / m), resume, False): m for m, c in configs.items()}
         for fut in cf.as_completed(futures):
             results[futures[fut]] = fut.result()
