@@ -23,12 +23,14 @@ from arli.rollout.simulate import RTCConfig
 
 def _from_pretrain(pretrain_dir: Path, level: str, shipped: Path, episodes: int):
     """The success table `arli pretrain` measured for the same policy file and episode count, if any."""
-    d = pretrain_dir / level.replace("/", "_").replace(".json", "")
-    f, policy = d / "base_success_by_delay.json", d / "policy.msgpack"
-    if not (f.exists() and policy.exists()) or policy.read_bytes() != shipped.read_bytes():
-        return None
-    rec = json.loads(f.read_text())
-    return rec["success"] if rec.get("episodes") == episodes else None
+    name = level.replace("/", "_").replace(".json", "")
+    for d in [pretrain_dir / name, *sorted(pretrain_dir.glob(f"{name}_k*"))]:  # plain and delayed-expert pipelines
+        f, policy = d / "base_success_by_delay.json", d / "policy.msgpack"
+        if f.exists() and policy.exists() and policy.read_bytes() == shipped.read_bytes():
+            rec = json.loads(f.read_text())
+            if rec.get("episodes") == episodes:
+                return rec["success"]
+    return None
 
 
 def main() -> None:

@@ -127,10 +127,14 @@ def chunk_indices(done: np.ndarray, success: np.ndarray, H: int, pad: bool, succ
 def build_dataset(traj: dict, H: int, hold: np.ndarray, pad: bool = True, successful_only: bool = True) -> dict:
     """Time-major rollout (`rollout_expert`) -> {obs [M, O], actions [M, H, A], mask [M, H], episode [M]}."""
     t, n, src, mask, episode = chunk_indices(traj["done"], traj["success"], H, pad, successful_only)
-    chunks = traj["actions"][src, n[:, None]]  # [M, H, A]
-    chunks = np.where(mask[..., None], chunks, np.asarray(hold, chunks.dtype)[None, None, :])
-    return {"obs": traj["obs"][t, n].astype(np.float32), "actions": chunks.astype(np.float32), "mask": mask,
-            "episode": episode}
+    return {"obs": traj["obs"][t, n].astype(np.float32), "actions": gather_chunks(traj["actions"], n, src, mask, hold),
+            "mask": mask, "episode": episode}
+
+
+def gather_chunks(actions: np.ndarray, n: np.ndarray, src: np.ndarray, mask: np.ndarray, hold: np.ndarray) -> np.ndarray:
+    """Chunks [M, H, A] from time-major actions [T, N, A] at `chunk_indices`' (n, src), `hold` where not `mask`."""
+    chunks = actions[src, n[:, None]]
+    return np.where(mask[..., None], chunks, np.asarray(hold, chunks.dtype)[None, None, :]).astype(np.float32)
 
 
 def collect_demos(env, expert, config: DemoConfig = DemoConfig(), seed: int = 0) -> tuple[dict, dict]:
