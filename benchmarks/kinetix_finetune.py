@@ -1,7 +1,8 @@
 """Kinetix finetuning experiment (paper section 4.1): methods x seeds per task -> results/kinetix/finetune/.
 
     python benchmarks/kinetix_finetune.py [--preset cpu_kinetix] [--tasks l/mjc_swimmer ...] [--methods ...]
-                                 [--env-steps N] [--seeds 0 1 2] [--workers 2] [--ray-address auto]
+                                 [--env-steps N] [--eval-every N] [--seeds 0 1 2] [--workers 2]
+                                 [--ray-address auto]
 
 d = 4, d_rl = 1, e = 4, H = 8; evaluation over the preset's eval_episodes (50, as the paper) with
 pi_rl's mean noise. Writes summary.json (schema in the README) and one plot per task; runs go to
@@ -30,6 +31,7 @@ def main() -> None:
     p.add_argument("--tasks", nargs="+", default=["l/mjc_swimmer", "l/mjc_walker", "l/car_launch"])
     p.add_argument("--methods", nargs="+", default=list(METHODS))
     p.add_argument("--env-steps", type=int, default=None)
+    p.add_argument("--eval-every", type=int, default=None)
     p.add_argument("--seeds", type=int, nargs="+", default=None)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--ray-address", default=None)
@@ -38,6 +40,8 @@ def main() -> None:
     cfg = presets.get_preset(args.preset)
     if args.env_steps:
         cfg = dataclasses.replace(cfg, env_steps=args.env_steps)
+    if args.eval_every:
+        cfg = dataclasses.replace(cfg, eval_every=args.eval_every)
     if args.seeds:
         cfg = dataclasses.replace(cfg, seeds=tuple(args.seeds))
     t0 = time.time()

@@ -61,6 +61,20 @@ def test_resume_with_other_config_is_refused(tmp_path):
         train.finetune(dataclasses.replace(cfg, gamma=0.9), tmp_path / "run", resume=True, progress=False)
 
 
+def test_resume_on_a_changed_base_policy_file_is_refused(tmp_path):
+    from arli.policies import flow
+
+    policy, meta = train.load_base_policy(CFG, ToyEnv())
+    path = tmp_path / "base.msgpack"
+    flow.save_policy(path, policy, meta)
+    cfg = dataclasses.replace(CFG, env_steps=240, eval_every=160, base_policy=str(path))
+    first = train.finetune(cfg, tmp_path / "run", progress=False)
+    assert first["base_policy_sha256"] == train.base_policy_digest(cfg)
+    flow.save_policy(path, policy, {**meta, "retrained": True})
+    with pytest.raises(ConfigError, match="another base policy"):
+        train.finetune(dataclasses.replace(cfg, env_steps=400), tmp_path / "run", resume=True, progress=False)
+
+
 def test_interrupt_then_resume_loses_nothing(tmp_path, monkeypatch):
     cfg = dataclasses.replace(CFG, env_steps=560, eval_every=160)
     ref = train.finetune(cfg, tmp_path / "ref", progress=False)

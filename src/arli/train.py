@@ -82,6 +82,13 @@ def setup(cfg: presets.FinetuneConfig) -> tuple[Env, sim.RolloutSpec, flow.FlowP
     return env, rollout_spec(cfg, meta), policy
 
 
+def base_policy_digest(cfg: presets.FinetuneConfig) -> str:
+    """SHA-256 of the base policy file a config names (a run must resume on the same weights)."""
+    import hashlib
+
+    return hashlib.sha256(registry.base_policy_path(cfg.env, cfg.base_policy).read_bytes()).hexdigest()
+
+
 def sac_config(cfg: presets.FinetuneConfig) -> sac.SACConfig:
     """The SAC settings of the config's method (residual RL has its own table)."""
     return cfg.residual_sac if get_method(cfg.method).residual else cfg.sac
@@ -174,9 +181,17 @@ def finetune(cfg: presets.FinetuneConfig, run_dir: str | Path, resume: bool = Fa
     eval_key = lambda i: jax.vmap(lambda s: jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(s), 99), i))(seeds)
 
     ckpt_path, metrics_path = run_dir / "checkpoint.msgpack", run_dir / "metrics.jsonl"
+    digest = base_policy_digest(cfg)
     template = jax.vmap(lambda s: init_state(cfg, env, spec, s))(seeds)
+    save = lambda ts, it: checkpoint.save(ckpt_path, ts, {"iteration": it, "base_policy_sha256": digest}, config=cfg)
     if resume and ckpt_path.exists():
         ts, meta = checkpoint.load(ckpt_path, template, config=cfg, may_differ=RESUMABLE_CHANGES)
+        if meta.get("base_policy_sha256", digest) != digest:
+            raise ConfigError(
+                f"{run_dir} was trained on another base policy file than "
+                f"{registry.base_policy_path(cfg.env, cfg.base_policy)} holds now; pass the original with "
+                "--base-policy or start a new run directory"
+            )
         done_iters = meta["iteration"]
         checkpoint.write_json(run_dir / "config.json", checkpoint.config_record(cfg))
         history = checkpoint.read_jsonl(metrics_path, max_iteration=done_iters)
@@ -214,20 +229,21 @@ def finetune(cfg: presets.FinetuneConfig, run_dir: str | Path, resume: bool = Fa
                 rec = _record(done_iters, ts, m)
                 history.append(rec)
                 checkpoint.append_jsonl(metrics_path, rec)
-                checkpoint.save(ckpt_path, ts, {"iteration": done_iters}, config=cfg)
+                save(ts, done_iters)
                 bar.update(task, completed=done_iters, description=f"{cfg.method} eval/success={succ.mean():.2f}")
         except KeyboardInterrupt:
-            checkpoint.save(ckpt_path, ts, {"iteration": done_iters}, config=cfg)
+            save(ts, done_iters)
             print(f"\ninterrupted: checkpoint saved at iteration {done_iters}; continue with --resume")
             raise
     if done_iters == 0 or not ckpt_path.exists():
-        checkpoint.save(ckpt_path, ts, {"iteration": done_iters}, config=cfg)
+        save(ts, done_iters)
     summary = {
         "method": cfg.method,
         "seeds": list(cfg.seeds),
         "env_steps": int(history[-1]["env_steps_mean"]),
         "final_success": history[-1]["eval/success"],
         "base_success": history[0]["eval/base_success"],
+        "base_policy_sha256": digest,
         "curve": [[h["env_steps_mean"], float(np.mean(h["eval/success"])), _stderr(h["eval/success"])] for h in history],
         "wall_s": time.time() - t0,
     }
