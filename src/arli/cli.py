@@ -160,8 +160,22 @@ def _plot(a: Plot) -> None:
     print(f"wrote {a.out}")
 
 
-DEMO_TASKS = {"kinetix": "cpu_kinetix", "toy": "cpu_toy"}
-"""Demo task -> the preset it runs (kinetix: the shipped l/mjc_swimmer base policy)."""
+@dataclasses.dataclass(frozen=True)
+class DemoTask:
+    """What `arli demo` runs for one task."""
+
+    preset: str
+    methods: tuple[str, ...]
+    env_steps: int
+    eval_every: int
+
+
+DEMO_TASKS = {
+    # The shipped swimmer policy keeps 0.4 success at d = 4 only with RTC (0 without), so the demo
+    # compares the RTC variants: DSRL's stale s_{t-d} against ARLI's full state.
+    "kinetix": DemoTask("cpu_kinetix", ("dsrl_rtc", "arli_rtc"), 4_000, 2_000),
+    "toy": DemoTask("cpu_toy", ("dsrl", "arli"), 20_000, 4_000),
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -169,31 +183,27 @@ class Demo:
     """The embedded default: ARLI vs naive asynchronous DSRL on kinetix/l/mjc_swimmer (or the toy task)."""
 
     task: Literal["kinetix", "toy"] = "kinetix"
-    """`kinetix`: the shipped mjc_swimmer base policy, preset cpu_kinetix; `toy`: preset cpu_toy."""
+    """`kinetix`: the shipped mjc_swimmer base policy, preset cpu_kinetix, with RTC; `toy`: preset cpu_toy."""
     out_dir: str | None = None
     """Where runs, summary.json and summary.png go (default runs/demo/<task>)."""
     env_steps: int | None = None
-    """Environment steps per seed (default: DEMO_ENV_STEPS of the task)."""
+    """Environment steps per seed (default: the task's DEMO_TASKS entry)."""
     seeds: tuple[int, ...] | None = None
     """Seeds, batched into one program (default: the preset's)."""
-
-
-DEMO_ENV_STEPS = {"kinetix": 12_000, "toy": 20_000}
-DEMO_EVAL_EVERY = {"kinetix": 4_000, "toy": 4_000}
 
 
 def _demo(a: Demo) -> None:
     from arli import presets
 
-    preset = DEMO_TASKS[a.task]
-    cfg = presets.get_preset(preset)
-    steps = a.env_steps or DEMO_ENV_STEPS[a.task]
+    task = DEMO_TASKS[a.task]
+    cfg = presets.get_preset(task.preset)
+    steps = a.env_steps or task.env_steps
     seeds = a.seeds or cfg.seeds
     out = a.out_dir or f"runs/demo/{a.task}"
     print(f"arli demo: finetuning the shipped {cfg.env} base policy at d={cfg.timing.d}, d_rl={cfg.timing.d_rl} "
-          f"with naive async DSRL and ARLI, {len(seeds)} seeds, {steps} env steps each (preset {preset})")
-    _compare(["--preset", preset, "--methods", "dsrl", "arli", "--out-dir", out, "--env-steps", str(steps),
-              "--eval-every", str(DEMO_EVAL_EVERY[a.task]), "--seeds", *map(str, seeds)])
+          f"with {' and '.join(task.methods)}, {len(seeds)} seeds, {steps} env steps each (preset {task.preset})")
+    _compare(["--preset", task.preset, "--methods", *task.methods, "--out-dir", out, "--env-steps", str(steps),
+              "--eval-every", str(task.eval_every), "--seeds", *map(str, seeds)])
 
 
 @dataclasses.dataclass(frozen=True)

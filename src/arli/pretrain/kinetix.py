@@ -2,9 +2,12 @@
 
 `arli pretrain kinetix/<level>` runs the stages in order and skips any stage whose output already
 exists in the work directory, so an interrupted pipeline continues where it stopped. Differences
-from the RTC pipeline (DESIGN.md section 3): a plain PPO expert (no RPO) for ~6M steps instead of
-65M, 262k demonstration transitions instead of ~1M, and BC stopped early (5 epochs by default; ARLI
-used RTC's checkpoint after 5 of 32 epochs) so that the base policy leaves room for RL.
+from the RTC pipeline (DESIGN.md section 3): a PPO expert (no RPO) for a few million steps instead
+of 65M that acts on a 4-step-old observation plus the 4 actions in flight (`expert_obs_delay`; a
+plain expert on `l/mjc_swimmer` solves 1.0 undelayed but 0.26 with one step of observation delay,
+and its BC chunks fail at d >= 2), 262k demonstration transitions instead of ~1M, and BC stopped
+early (5 epochs by default; ARLI used RTC's checkpoint after 5 of 32 epochs) so that the base
+policy leaves room for RL.
 """
 
 from __future__ import annotations
@@ -38,10 +41,11 @@ class PretrainConfig:
     """Demonstration rollout and chunking (H = 8)."""
     env_action_noise: float = 0.1
     """Gaussian action noise in the env while collecting demonstrations (RTC pipeline: 0.1)."""
-    expert_obs_delay: int = 0
+    expert_obs_delay: int = 4
     """k > 0: the expert acts on (s_{t-k}, a_{t-k:t}) (`arli.envs.delayed`) in training and while
     demonstrating, so that its demonstrations' chunks stay valid under an inference delay up to k;
-    the demonstrations record the undelayed s_t. Stage outputs then go to <level>_k<k>/."""
+    the demonstrations record the undelayed s_t, and stage outputs go to <level>_k<k>/. 0: the RTC
+    pipeline's plain expert, whose chunks collapse under delay on reactive levels."""
     bc_epochs: int = 5
     """BC epochs (deliberately early, as ARLI's base policy)."""
     bc_hidden: int = 256
