@@ -33,8 +33,9 @@ def base_policy_path(env_name: str, override: str | None = None) -> Path:
         return Path(override)
     path = Path(str(resources.files("arli") / "assets" / "policies" / shipped_policy_name(env_name)))
     if not path.exists():
+        build = f"arli pretrain {env_name}" if env_name.startswith("kinetix/") else f"arli train-base --env {env_name}"
         raise FileNotFoundError(
             f"no base policy shipped for env {env_name!r} (looked for {path}); train one with "
-            f"`arli train-base --env {env_name}` and pass it with --base-policy"
+            f"`{build}` and pass it with --base-policy"
         )
     return path
