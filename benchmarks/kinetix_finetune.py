@@ -5,8 +5,10 @@
                                  [--ray-address auto]
 
 d = 4, d_rl = 1, e = 4, H = 8; evaluation over the preset's eval_episodes (50, as the paper) with
-pi_rl's mean noise. Writes summary.json (schema in the README) and one plot per task; runs go to
-runs/bench_kinetix/<preset>/<task>/<method>/ and resume when interrupted.
+pi_rl's mean noise; `train_success_per_seed` is the success rate of all episodes played while
+training (warm-up included, pi_rl sampling its noise). Writes summary.json (schema in the README)
+and one plot per task; runs go to runs/bench_kinetix/<preset>/<task>/<method>/ and resume when
+interrupted.
 """
 
 from __future__ import annotations
@@ -56,7 +58,8 @@ def main() -> None:
         s = compare.summarise("kinetix", tcfg, results, None)
         summary["tasks"][task] = {
             "base_success": float(np.mean([r["base_success"] for r in s["methods"].values()])),
-            "methods": {m: {k: r[k] for k in ("final_success_mean", "final_success_stderr", "final_success_per_seed", "curve")}
+            "methods": {m: {k: r[k] for k in ("final_success_mean", "final_success_stderr", "final_success_per_seed",
+                                   "train_success_per_seed", "curve")}
                         for m, r in s["methods"].items()},
         }
         compare.plot(s, out / f"{task.replace('/', '_')}.png", f"{task} ({args.preset})")

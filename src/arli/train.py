@@ -244,6 +244,7 @@ def finetune(cfg: presets.FinetuneConfig, run_dir: str | Path, resume: bool = Fa
         "final_success": history[-1]["eval/success"],
         "base_success": history[0]["eval/base_success"],
         "base_policy_sha256": digest,
+        "train_success": history[-1]["train/cumulative_episode_success"],
         "curve": [[h["env_steps_mean"], float(np.mean(h["eval/success"])), _stderr(h["eval/success"])] for h in history],
         "wall_s": time.time() - t0,
     }

@@ -121,6 +121,7 @@ def summarise(benchmark: str, cfg: presets.FinetuneConfig, results: dict, base_b
             "final_success_stderr": stderr(r["final_success"]),
             "final_success_per_seed": [float(x) for x in r["final_success"]],
             "base_success": float(np.mean(r["base_success"])),
+            "train_success_per_seed": [float(x) for x in r.get("train_success", [])],
             "curve": r["curve"],
         }
     return {
