@@ -180,7 +180,7 @@ DEMO_TASKS = {
 
 @dataclasses.dataclass(frozen=True)
 class Demo:
-    """The embedded default: ARLI vs naive asynchronous DSRL on kinetix/l/mjc_swimmer (or the toy task)."""
+    """The embedded default: ARLI vs async DSRL, both with RTC, on kinetix/l/mjc_swimmer (or the toy task)."""
 
     task: Literal["kinetix", "toy"] = "kinetix"
     """`kinetix`: the shipped mjc_swimmer base policy, preset cpu_kinetix, with RTC; `toy`: preset cpu_toy."""

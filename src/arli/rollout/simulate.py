@@ -72,7 +72,7 @@ class RolloutSpec:
     a_res = b_w tanh(.) to every executed action, acting on (s_t, a_t) each step."""
     rl_features: tuple[int, ...] | None = None
     """Observation indices pi_rl and the critic see (None: all). The base policy always gets the
-    whole observation; see `arli.envs.base.varying_features` for pruning constant features."""
+    whole observation; `arli.pretrain.demos.varying_features` finds the non-constant ones."""
 
     def __post_init__(self):
         if self.rtc is not None and self.timing.mode != "async":
