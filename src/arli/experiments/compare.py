@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import platform
 import sys
 import time
@@ -20,8 +21,6 @@ from arli.rollout import simulate as sim
 
 def machine() -> str:
     """A short description of the machine a result came from."""
-    import os
-
     return f"{platform.machine()} {os.cpu_count()} cores, {platform.system()}, jax {jax.__version__} on {jax.default_backend()}"
 
 
@@ -50,7 +49,6 @@ def base_success_by_delay(cfg: presets.FinetuneConfig, delays, num_episodes: int
 def _exit_with_parent(parent: int) -> None:
     """Worker initializer: end this process when the parent is gone (killed, not just interrupted),
     so that no orphan keeps training; runs resume from their last checkpoint."""
-    import os
     import threading
 
     def watch():
@@ -100,8 +98,6 @@ def run_methods(
         return results
     import concurrent.futures as cf
     import multiprocessing as mp
-
-    import os
 
     with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_exit_with_parent,
                                 initargs=(os.getpid(),)) as pool:
