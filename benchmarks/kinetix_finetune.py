@@ -37,6 +37,8 @@ def main() -> None:
     p.add_argument("--seeds", type=int, nargs="+", default=None)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--ray-address", default=None)
+    p.add_argument("--no-batch-methods", dest="batch_methods", action="store_false",
+                   help="one program per method instead of one per group of equal shapes")
     p.add_argument("--out", default="results/kinetix/finetune")
     args = p.parse_args()
     cfg = presets.get_preset(args.preset)
@@ -54,7 +56,8 @@ def main() -> None:
     for task in args.tasks:
         tcfg = dataclasses.replace(cfg, env=f"kinetix/{task}")
         runs = Path("runs/bench_kinetix") / args.preset / task.replace("/", "_")
-        results = compare.run_methods(tcfg, args.methods, runs, workers=args.workers, ray_address=args.ray_address)
+        results = compare.run_methods(tcfg, args.methods, runs, workers=args.workers, ray_address=args.ray_address,
+                                  batch_methods=args.batch_methods)
         s = compare.summarise("kinetix", tcfg, results, None)
         summary["tasks"][task] = {
             "base_success": float(np.mean([r["base_success"] for r in s["methods"].values()])),

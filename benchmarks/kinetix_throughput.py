@@ -3,7 +3,7 @@
     python benchmarks/kinetix_throughput.py [--level l/mjc_swimmer] [--presets cpu_kinetix paper_kinetix]
 
 Writes results/kinetix/throughput.json. Per preset: environment steps/s and SAC gradient updates/s
-of the jitted training block (rollout + updates, all seeds batched), compile excluded; the raw
+of the jitted training block (rollout + updates, all seeds and the --methods batched), compile excluded; the raw
 `scan(vmap(step))` throughput of the same level in the same run; XLA's FLOP count of one update
 and the matmul FLOP/s this CPU reaches, giving the update rate a pure-FLOP bound would allow.
 The base policy is the level's shipped one unless --base-policy names another; its file also
@@ -76,21 +76,24 @@ def update_flops(cfg, obs_dim, w_dim) -> float:
     return float(cost["flops"])
 
 
-def loop_throughput(cfg, iters: int) -> dict:
-    env, spec, policy = train.setup(cfg)
+def loop_throughput(cfg, methods, iters: int) -> dict:
+    """The training block of `methods` (equal shapes, one program) x the preset's seeds."""
+    cfgs = [dataclasses.replace(cfg, method=m) for m in methods]
+    env, spec, policy, scales = train.setup_batch(cfgs)
     num_updates = cfg.sac.utd * cfg.num_envs
     _, train_j, _ = train._block_fns(env, spec, num_updates, 1)
-    ts = jax.vmap(lambda s: train.init_state(cfg, env, spec, s))(jnp.asarray(cfg.seeds))
-    ts = jax.vmap(lambda t: train.collect(env, spec, policy, "warmup", t)[0])(ts)  # a non-empty buffer
+    rtc = jnp.repeat(jnp.asarray(scales), len(cfg.seeds))
+    ts = jax.vmap(lambda s: train.init_state(cfg, env, spec, s))(jnp.asarray(cfg.seeds * len(methods)))
+    ts = jax.vmap(lambda t, r: train.collect(env, spec, policy, "warmup", t, r)[0])(ts, rtc)  # a non-empty buffer
     t = time.perf_counter()
-    ts, _ = train_j(policy, ts, iters)
+    ts, _ = train_j(policy, ts, rtc, iters)
     jax.block_until_ready(ts)
     compile_s = time.perf_counter() - t
-    dt, _ = timed(lambda p, s: train_j(p, s, iters), policy, ts, repeats=2)
-    seeds = len(cfg.seeds)
+    dt, _ = timed(lambda p, s: train_j(p, s, rtc, iters), policy, ts, repeats=2)
+    seeds = len(cfg.seeds) * len(methods)
     steps = iters * cfg.num_envs * spec.timing.cycle_length * seeds
     return {
-        "seeds": seeds, "num_envs": cfg.num_envs, "utd": cfg.sac.utd, "num_critics": cfg.sac.num_critics,
+        "methods": list(methods), "runs": seeds, "num_envs": cfg.num_envs, "utd": cfg.sac.utd, "num_critics": cfg.sac.num_critics,
         "rl_obs": cfg.rl_obs, "iterations_timed": iters, "first_call_s": compile_s,
         "env_steps_per_s": steps / dt, "updates_per_s": iters * num_updates * seeds / dt,
         "obs_dim": spec.rl_state_dim(env.obs_dim, env.action_dim), "w_dim": spec.w_dim(env.action_dim),
@@ -101,7 +104,8 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--level", default="l/mjc_swimmer")
     p.add_argument("--presets", nargs="+", default=["cpu_kinetix", "paper_kinetix"])
-    p.add_argument("--method", default="arli")
+    p.add_argument("--methods", nargs="+", default=["arli"],
+                   help="methods of equal shapes measured as one program (e.g. arli arli_rtc)")
     p.add_argument("--iters", type=int, default=4)
     p.add_argument("--base-policy", default=None)
     p.add_argument("--out", default="results/kinetix/throughput.json")
@@ -113,11 +117,11 @@ def main() -> None:
     raw = raw_env_throughput(registry.make_env(env_name))
     peak = matmul_flops_per_s()
     out = {"benchmark": "kinetix_throughput", "command": "python " + " ".join(sys.argv), "machine": machine(),
-           "level": args.level, "method": args.method, "buffer_capacity": args.buffer_capacity, "raw_env_steps_per_s": raw, "matmul_flops_per_s": peak, "presets": {}}
+           "level": args.level, "methods": args.methods, "buffer_capacity": args.buffer_capacity, "raw_env_steps_per_s": raw, "matmul_flops_per_s": peak, "presets": {}}
     for name in args.presets:
-        cfg = dataclasses.replace(presets.get_preset(name), env=env_name, method=args.method,
+        cfg = dataclasses.replace(presets.get_preset(name), env=env_name,
                                   buffer_capacity=args.buffer_capacity, base_policy=args.base_policy)
-        r = loop_throughput(cfg, args.iters)
+        r = loop_throughput(cfg, args.methods, args.iters)
         flops = update_flops(cfg, r["obs_dim"], r["w_dim"])
         r["update_flops"] = flops
         r["flop_limit_updates_per_s"] = peak / flops

@@ -31,6 +31,8 @@ def main() -> None:
     p.add_argument("--delay-episodes", type=int, default=2048)
     p.add_argument("--workers", type=int, default=2, help="methods trained in parallel processes")
     p.add_argument("--ray-address", default=None, help="run the methods on a Ray cluster (auto, ray://host:port, local)")
+    p.add_argument("--no-batch-methods", dest="batch_methods", action="store_false",
+                   help="one program per method instead of one per group of equal shapes")
     args = p.parse_args()
     cfg = presets.get_preset("cpu_toy")
     if args.env_steps:
@@ -38,7 +40,8 @@ def main() -> None:
     if args.seeds:
         cfg = dataclasses.replace(cfg, seeds=tuple(args.seeds))
     t0 = time.time()
-    results = compare.run_methods(cfg, args.methods, Path(args.runs), workers=args.workers, ray_address=args.ray_address)
+    results = compare.run_methods(cfg, args.methods, Path(args.runs), workers=args.workers, ray_address=args.ray_address,
+                                  batch_methods=args.batch_methods)
     by_delay = compare.base_success_by_delay(cfg, range(cfg.timing.e + 1), args.delay_episodes)
     summary = compare.summarise("toy", cfg, results, by_delay)
     summary["command"] = "python " + " ".join(sys.argv)

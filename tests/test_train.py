@@ -47,10 +47,10 @@ def test_training_block_compiles_once():
     policy, _ = train.load_base_policy(CFG, env)
     _, train_j, _ = train._block_fns(env, spec, 2, 4)
     ts = jax.vmap(lambda s: train.init_state(CFG, env, spec, s))(np.arange(2))
-    ts, _ = train_j(policy, ts, 3)
+    ts, _ = train_j(policy, ts, np.ones(2, np.float32), 3)
     after_first = traces["n"]
     for _ in range(3):
-        ts, _ = train_j(policy, ts, 3)
+        ts, _ = train_j(policy, ts, np.ones(2, np.float32), 3)
     assert after_first > 0 and traces["n"] == after_first
 
 
@@ -143,3 +143,49 @@ def test_varying_observation_features_come_from_the_base_policy_file(tmp_path):
     assert spec.rl_features == (0, 2)
     ts = train.init_state(cfg, env, spec, 0)
     assert ts.buffer.data["obs"].shape[-1] == spec.rl_state_dim(env.obs_dim, env.action_dim) < train.rollout_spec(CFG).rl_state_dim(env.obs_dim, env.action_dim)
+
+
+def test_methods_of_equal_shapes_are_grouped():
+    methods = ["dsrl", "dsrl_rtc", "arli", "arli_rtc", "residual", "sync"]
+    assert train.batch_groups(CFG, methods) == [["dsrl", "dsrl_rtc"], ["arli", "arli_rtc"], ["residual"], ["sync"]]
+    with pytest.raises(ConfigError, match="different shapes"):
+        train.setup_batch([dataclasses.replace(CFG, method=m) for m in ("dsrl", "arli")])
+    with pytest.raises(ConfigError, match="differ only in `method`"):
+        train.setup_batch([dataclasses.replace(CFG, method="dsrl"), dataclasses.replace(CFG, method="dsrl_rtc", gamma=0.9)])
+
+
+def test_a_batch_of_methods_reproduces_each_method_run_alone(tmp_path):
+    cfg = dataclasses.replace(CFG, env_steps=400, eval_every=160, seeds=(0, 1))
+    cfgs = [dataclasses.replace(cfg, method=m) for m in ("dsrl", "dsrl_rtc")]
+    batch = train.finetune_batch(cfgs, [tmp_path / "batch" / c.method for c in cfgs], progress=False)
+    for c, b in zip(cfgs, batch):
+        alone = train.finetune(c, tmp_path / "alone" / c.method, progress=False)
+        assert b["method"] == c.method and b["batched_with"] == [x.method for x in cfgs if x is not c]
+        assert b["curve"] == alone["curve"] and b["train_curve"] == alone["train_curve"]
+        env, spec, _ = train.setup(c)
+        template = jax.vmap(lambda s: train.init_state(c, env, spec, s))(np.asarray(c.seeds))
+        got, _ = checkpoint.load(tmp_path / "batch" / c.method / "checkpoint.msgpack", template, config=c)
+        want, _ = checkpoint.load(tmp_path / "alone" / c.method / "checkpoint.msgpack", template, config=c)
+        for x, y in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want)):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
+    # the batch resumes as one program, each method from its own run directory
+    longer = [dataclasses.replace(c, env_steps=560) for c in cfgs]
+    resumed = train.finetune_batch(longer, [tmp_path / "batch" / c.method for c in cfgs], resume=True, progress=False)
+    assert [r["curve"][: len(b["curve"])] for r, b in zip(resumed, batch)] == [b["curve"] for b in batch]
+    assert all(len(r["curve"]) > len(b["curve"]) for r, b in zip(resumed, batch))
+
+
+def test_windowed_training_success_adds_up_to_the_cumulative_rate(tmp_path):
+    cfg = dataclasses.replace(CFG, env_steps=560, eval_every=160)
+    train.finetune(cfg, tmp_path / "r", progress=False)
+    recs = checkpoint.read_jsonl(tmp_path / "r" / "metrics.jsonl")
+    episodes, successes = 0, 0.0
+    for r in recs:
+        new = r["train/episodes"][0] - episodes
+        if new:
+            successes += r["train/episode_success"][0] * new
+        else:
+            assert r["train/episode_success"][0] is None
+        episodes = r["train/episodes"][0]
+        assert successes == pytest.approx(r["train/successes"][0])
+        assert r["train/cumulative_episode_success"][0] == pytest.approx(successes / max(episodes, 1))

@@ -78,7 +78,9 @@ class Compare:
     delays: bool = False
     """Also measure the base policy's success at d = 0..e."""
     workers: int = 2
-    """Methods trained in parallel local processes."""
+    """Jobs (groups of methods) trained in parallel local processes."""
+    batch_methods: bool = True
+    """Train methods of equal shapes (dsrl with dsrl_rtc, arli with arli_rtc) as one program."""
     ray_address: str | None = None
     """Run the methods as tasks on a Ray cluster ("auto", "ray://host:port", "local")."""
 
@@ -127,7 +129,8 @@ def _compare(args: list[str]) -> None:
     a = tyro.cli(CompareArgs, args=args, default=CompareArgs(config=base), prog="arli compare",
                  description=Compare.__doc__)
     out = Path(a.out_dir)
-    results = compare.run_methods(a.config, a.methods, out, workers=a.workers, ray_address=a.ray_address)
+    results = compare.run_methods(a.config, a.methods, out, workers=a.workers, ray_address=a.ray_address,
+                                  batch_methods=a.batch_methods)
     by_delay = compare.base_success_by_delay(a.config, range(a.config.timing.e + 1), 1024) if a.delays else None
     summary = compare.summarise(a.config.env, a.config, results, by_delay)
     compare.write_summary(summary, out, a.config.env)

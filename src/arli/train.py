@@ -1,8 +1,10 @@
 """Online finetuning of a frozen flow policy with noise-space SAC under simulated latency.
 
-Pure per-seed functions (`init_state`, `collect`, `train_iteration`) are vmapped over seeds and
-jitted once; the driver `finetune` is the imperative shell: warm-up, training blocks, periodic
-evaluation, metrics JSONL, atomic checkpoints and resume.
+Pure per-seed functions (`init_state`, `collect`, `train_iteration`) are vmapped over runs and
+jitted once: the seeds of a method, and with `finetune_batch` several methods of equal shapes
+(`batch_groups`: e.g. dsrl with dsrl_rtc, whose RTC guidance is a per-run scale of 0 or 1). The
+drivers `finetune` / `finetune_batch` are the imperative shell: warm-up, training blocks, periodic
+evaluation, metrics JSONL, atomic checkpoints and resume, one run directory per method.
 """
 
 from __future__ import annotations
@@ -111,12 +113,13 @@ def init_state(cfg: presets.FinetuneConfig, env: Env, spec: sim.RolloutSpec, see
     return TrainState(agent, buffer, carries, k_run, z, z, z, z)
 
 
-def collect(env: Env, spec: sim.RolloutSpec, policy: flow.FlowPolicy, act_mode: sim.ActMode, ts: TrainState):
+def collect(env: Env, spec: sim.RolloutSpec, policy: flow.FlowPolicy, act_mode: sim.ActMode, ts: TrainState,
+            rtc_scale: jax.Array | float = 1.0):
     """One decision cycle in every environment; the transitions go into the buffer."""
     rng, key = jax.random.split(ts.rng)
     keys = jax.random.split(key, ts.carries.start.shape[0])
     carries, trans, valid, stats = jax.vmap(
-        lambda c, k: sim.run_cycle(env, spec, policy, ts.agent, act_mode, c, k)
+        lambda c, k: sim.run_cycle(env, spec, policy, ts.agent, act_mode, c, k, rtc_scale=rtc_scale)
     )(ts.carries, keys)
     if spec.residual:  # [N, L] per-step transitions -> [N * L]
         trans, valid = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), (trans, valid))
@@ -131,30 +134,64 @@ def collect(env: Env, spec: sim.RolloutSpec, policy: flow.FlowPolicy, act_mode: 
     return ts, stats
 
 
-def train_iteration(env, spec, policy, num_updates: int, ts: TrainState):
+def train_iteration(env, spec, policy, num_updates: int, ts: TrainState, rtc_scale: jax.Array | float = 1.0):
     """Collect one cycle with pi_rl, then `num_updates` SAC gradient steps (UTD x envs)."""
-    ts, _ = collect(env, spec, policy, "policy", ts)
+    ts, _ = collect(env, spec, policy, "policy", ts, rtc_scale)
     rng, key = jax.random.split(ts.rng)
     agent, metrics = sac.update_from_buffer(ts.agent, ts.buffer, key, num_updates)
     return ts.replace(agent=agent, rng=rng), metrics
 
 
 def _block_fns(env: Env, spec: sim.RolloutSpec, num_updates: int, eval_episodes: int):
-    """Jitted, seed-vmapped programs: warm-up block, training block, evaluation."""
+    """Jitted programs vmapped over runs (seeds, and methods of equal shapes), each run with its
+    RTC scale: warm-up block, training block, evaluation."""
 
-    def warm(policy, ts, n):
-        return jax.lax.scan(lambda t, _: (collect(env, spec, policy, "warmup", t)[0], None), ts, None, n)[0]
+    def warm(policy, ts, rtc_scale, n):
+        return jax.lax.scan(lambda t, _: (collect(env, spec, policy, "warmup", t, rtc_scale)[0], None), ts, None, n)[0]
 
-    def train(policy, ts, n):
-        return jax.lax.scan(lambda t, _: train_iteration(env, spec, policy, num_updates, t), ts, None, n)
+    def train(policy, ts, rtc_scale, n):
+        return jax.lax.scan(lambda t, _: train_iteration(env, spec, policy, num_updates, t, rtc_scale), ts, None, n)
 
-    def evaluate(policy, agent, key, mode):
-        return sim.evaluate(env, spec, policy, agent, mode, key, eval_episodes)
+    def evaluate(policy, agent, key, rtc_scale, mode):
+        return sim.evaluate(env, spec, policy, agent, mode, key, eval_episodes, rtc_scale)
 
-    warm_j = jax.jit(jax.vmap(warm, in_axes=(None, 0, None)), static_argnums=2)
-    train_j = jax.jit(jax.vmap(train, in_axes=(None, 0, None)), static_argnums=2)
-    eval_j = jax.jit(jax.vmap(evaluate, in_axes=(None, 0, 0, None)), static_argnums=3)
+    warm_j = jax.jit(jax.vmap(warm, in_axes=(None, 0, 0, None)), static_argnums=3)
+    train_j = jax.jit(jax.vmap(train, in_axes=(None, 0, 0, None)), static_argnums=3)
+    eval_j = jax.jit(jax.vmap(evaluate, in_axes=(None, 0, 0, 0, None)), static_argnums=4)
     return warm_j, train_j, eval_j
+
+
+def batch_groups(cfg: presets.FinetuneConfig, methods) -> list[list[str]]:
+    """`methods` grouped so that each group can run as one compiled program: their rollouts and
+    agents have equal shapes and differ at most in RTC guidance (e.g. dsrl with dsrl_rtc, arli with
+    arli_rtc). Order is kept within and across groups."""
+    groups: dict[sim.RolloutSpec, list[str]] = {}
+    for m in methods:
+        c = dataclasses.replace(cfg, method=m, rl_obs="all")
+        spec = dataclasses.replace(rollout_spec(c), rtc=None)
+        groups.setdefault((spec, sac_config(c)), []).append(m)
+    return list(groups.values())
+
+
+def setup_batch(cfgs) -> tuple[Env, sim.RolloutSpec, flow.FlowPolicy, np.ndarray]:
+    """Environment, shared rollout spec, base policy and per-config RTC scale (1 or 0) of configs
+    that run as one program; a ConfigError says what differs when they cannot."""
+    cfgs = list(cfgs)
+    rest = {json.dumps(dataclasses.asdict(dataclasses.replace(c, method="*")), sort_keys=True, default=str) for c in cfgs}
+    if len(rest) > 1:
+        raise ConfigError("configs batched into one program must differ only in `method`; run them separately")
+    env = registry.make_env(cfgs[0].env)
+    policy, meta = load_base_policy(cfgs[0], env)
+    specs = [rollout_spec(c, meta) for c in cfgs]
+    plain = {dataclasses.replace(s, rtc=None) for s in specs}
+    if len(plain) > 1 or len({sac_config(c) for c in cfgs}) > 1:
+        raise ConfigError(
+            f"methods {[c.method for c in cfgs]} have rollouts or agents of different shapes and cannot share "
+            "one program; group them with arli.train.batch_groups"
+        )
+    rtc_cfg = next((s.rtc for s in specs if s.rtc is not None), None)
+    spec = dataclasses.replace(plain.pop(), rtc=rtc_cfg)
+    return env, spec, policy, np.asarray([float(s.rtc is not None) for s in specs], np.float32)
 
 
 def load_base_policy(cfg: presets.FinetuneConfig, env: Env) -> tuple[flow.FlowPolicy, dict]:
@@ -173,83 +210,150 @@ def load_base_policy(cfg: presets.FinetuneConfig, env: Env) -> tuple[flow.FlowPo
 
 def finetune(cfg: presets.FinetuneConfig, run_dir: str | Path, resume: bool = False, progress: bool = True) -> dict:
     """Run (or resume) a finetuning run; returns the final summary (also in run_dir/summary.json)."""
-    run_dir = Path(run_dir)
-    env, spec, policy = setup(cfg)
+    return finetune_batch([cfg], [run_dir], resume=resume, progress=progress)[0]
+
+
+@dataclasses.dataclass
+class _Run:
+    """One method's run inside a batch: its config, files, history and rows of the batched state."""
+
+    cfg: presets.FinetuneConfig
+    dir: Path
+    rows: slice
+    history: list = dataclasses.field(default_factory=list)
+
+    @property
+    def ckpt(self) -> Path:
+        return self.dir / "checkpoint.msgpack"
+
+    @property
+    def metrics(self) -> Path:
+        return self.dir / "metrics.jsonl"
+
+
+def finetune_batch(cfgs, run_dirs, resume: bool = False, progress: bool = True) -> list[dict]:
+    """Finetune several methods of equal shapes (`batch_groups`) and all their seeds in one compiled
+    program; each method keeps its own run directory (config, metrics, checkpoint, summary), exactly
+    as if it had run alone. Returns the methods' summaries in order."""
+    cfgs = list(cfgs)
+    cfg = cfgs[0]
+    env, spec, policy, scales = setup_batch(cfgs)
+    S = len(cfg.seeds)
+    runs = [_Run(c, Path(d), slice(i * S, (i + 1) * S)) for i, (c, d) in enumerate(zip(cfgs, run_dirs))]
     num_updates = sac_config(cfg).utd * cfg.num_envs * spec.transitions_per_cycle
     warm_j, train_j, eval_j = _block_fns(env, spec, num_updates, cfg.eval_episodes)
-    seeds = jnp.asarray(cfg.seeds, jnp.int32)
+    seeds = jnp.asarray(cfg.seeds * len(runs), jnp.int32)
+    rtc_scale = jnp.asarray(np.repeat(scales, S))
     eval_key = lambda i: jax.vmap(lambda s: jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(s), 99), i))(seeds)
-
-    ckpt_path, metrics_path = run_dir / "checkpoint.msgpack", run_dir / "metrics.jsonl"
+    rows = lambda tree, r: jax.tree_util.tree_map(lambda x: x[r.rows], tree)
     digest = base_policy_digest(cfg)
     template = jax.vmap(lambda s: init_state(cfg, env, spec, s))(seeds)
-    save = lambda ts, it: checkpoint.save(ckpt_path, ts, {"iteration": it, "base_policy_sha256": digest}, config=cfg)
-    if resume and ckpt_path.exists():
-        ts, meta = checkpoint.load(ckpt_path, template, config=cfg, may_differ=RESUMABLE_CHANGES)
-        if meta.get("base_policy_sha256", digest) != digest:
-            raise ConfigError(
-                f"{run_dir} was trained on another base policy file than "
-                f"{registry.base_policy_path(cfg.env, cfg.base_policy)} holds now; pass the original with "
-                "--base-policy or start a new run directory"
-            )
-        done_iters = meta["iteration"]
-        checkpoint.write_json(run_dir / "config.json", checkpoint.config_record(cfg))
-        history = checkpoint.read_jsonl(metrics_path, max_iteration=done_iters)
-    else:
-        if resume and run_dir.exists():
-            print(f"no checkpoint in {run_dir}; starting a new run")
-        elif ckpt_path.exists():
-            raise ConfigError(f"{run_dir} already holds a run; pass --resume to continue it or choose another --run-dir")
-        run_dir.mkdir(parents=True, exist_ok=True)
-        checkpoint.write_json(run_dir / "config.json", checkpoint.config_record(cfg))
-        ts, done_iters, history = template, 0, []
+
+    def save(ts, it):
+        for r in runs:
+            checkpoint.save(r.ckpt, rows(ts, r), {"iteration": it, "base_policy_sha256": digest}, config=r.cfg)
+
+    parts, done = [], set()
+    for r in runs:
+        if resume and r.ckpt.exists():
+            part, meta = checkpoint.load(r.ckpt, rows(template, r), config=r.cfg, may_differ=RESUMABLE_CHANGES)
+            if meta.get("base_policy_sha256", digest) != digest:
+                raise ConfigError(
+                    f"{r.dir} was trained on another base policy file than "
+                    f"{registry.base_policy_path(cfg.env, cfg.base_policy)} holds now; pass the original with "
+                    "--base-policy or start a new run directory"
+                )
+            done.add(meta["iteration"])
+            r.history = checkpoint.read_jsonl(r.metrics, max_iteration=meta["iteration"])
+        else:
+            if resume and r.dir.exists():
+                print(f"no checkpoint in {r.dir}; starting a new run")
+            elif r.ckpt.exists():
+                raise ConfigError(f"{r.dir} already holds a run; pass --resume to continue it or choose another --run-dir")
+            part = rows(template, r)
+            done.add(None)
+        parts.append(part)
+        r.dir.mkdir(parents=True, exist_ok=True)
+        checkpoint.write_json(r.dir / "config.json", checkpoint.config_record(r.cfg))
+    if len(done) > 1:
+        raise ConfigError(
+            f"runs {[str(r.dir) for r in runs]} stopped at different points ({sorted(map(str, done))}) and cannot "
+            "continue as one batch; resume them separately (--no-batch-methods)"
+        )
+    ts = jax.tree_util.tree_map(lambda *x: jnp.concatenate(x), *parts)
+    done_iters = done.pop()
+    if done_iters is None:
+        done_iters = 0
         warm_cycles = math.ceil(cfg.warmup_transitions / (cfg.num_envs * spec.transitions_per_cycle))
-        ts = warm_j(policy, ts, warm_cycles)
-        base = np.asarray(eval_j(policy, ts.agent, eval_key(0), "base"))
-        history.append(_record(0, ts, {"eval/success": base.tolist(), "eval/base_success": base.tolist()}))
-    checkpoint.write_jsonl(metrics_path, history)
+        ts = warm_j(policy, ts, rtc_scale, warm_cycles)
+        base = np.asarray(eval_j(policy, ts.agent, eval_key(0), rtc_scale, "base"))
+        for r in runs:
+            b = base[r.rows].tolist()
+            r.history = [_record(0, rows(ts, r), {"eval/success": b, "eval/base_success": b})]
+    for r in runs:
+        checkpoint.write_jsonl(r.metrics, r.history)
 
     L = spec.timing.cycle_length
     warm_steps = math.ceil(cfg.warmup_transitions / (cfg.num_envs * spec.transitions_per_cycle)) * cfg.num_envs * L
     total_iters = math.ceil(max(cfg.env_steps - warm_steps, 0) / (cfg.num_envs * L))
     block = max(1, math.ceil(cfg.eval_every / (cfg.num_envs * L)))
+    name = "+".join(c.method for c in cfgs)
     from rich.progress import Progress
 
     t0 = time.time()
     with Progress(disable=not progress, transient=True) as bar:
-        task = bar.add_task(f"{cfg.method} finetune", total=total_iters, completed=done_iters)
+        task = bar.add_task(f"{name} finetune", total=total_iters, completed=done_iters)
         try:
             while done_iters < total_iters:
                 n = min(block, total_iters - done_iters)
-                ts, metrics = train_j(policy, ts, n)
+                ts, metrics = train_j(policy, ts, rtc_scale, n)
                 done_iters += n
-                succ = np.asarray(eval_j(policy, ts.agent, eval_key(done_iters), "mean"))
-                m = {k: np.asarray(v)[:, -1].tolist() for k, v in metrics.items()}
-                m["eval/success"] = succ.tolist()
-                rec = _record(done_iters, ts, m)
-                history.append(rec)
-                checkpoint.append_jsonl(metrics_path, rec)
+                succ = np.asarray(eval_j(policy, ts.agent, eval_key(done_iters), rtc_scale, "mean"))
+                for r in runs:
+                    m = {k: np.asarray(v)[r.rows, -1].tolist() for k, v in metrics.items()}
+                    m["eval/success"] = succ[r.rows].tolist()
+                    rec = _record(done_iters, rows(ts, r), m, r.history[-1] if r.history else None)
+                    r.history.append(rec)
+                    checkpoint.append_jsonl(r.metrics, rec)
                 save(ts, done_iters)
-                bar.update(task, completed=done_iters, description=f"{cfg.method} eval/success={succ.mean():.2f}")
+                bar.update(task, completed=done_iters, description=f"{name} eval/success={succ.mean():.2f}")
         except KeyboardInterrupt:
             save(ts, done_iters)
             print(f"\ninterrupted: checkpoint saved at iteration {done_iters}; continue with --resume")
             raise
-    if done_iters == 0 or not ckpt_path.exists():
+    if done_iters == 0 or not all(r.ckpt.exists() for r in runs):
         save(ts, done_iters)
-    summary = {
-        "method": cfg.method,
-        "seeds": list(cfg.seeds),
-        "env_steps": int(history[-1]["env_steps_mean"]),
-        "final_success": history[-1]["eval/success"],
-        "base_success": history[0]["eval/base_success"],
-        "base_policy_sha256": digest,
-        "train_success": history[-1]["train/cumulative_episode_success"],
-        "curve": [[h["env_steps_mean"], float(np.mean(h["eval/success"])), _stderr(h["eval/success"])] for h in history],
-        "wall_s": time.time() - t0,
-    }
-    checkpoint.write_json(run_dir / "summary.json", summary)
-    return summary
+    wall = time.time() - t0
+    summaries = []
+    for r in runs:
+        h = r.history
+        summary = {
+            "method": r.cfg.method,
+            "seeds": list(cfg.seeds),
+            "env_steps": int(h[-1]["env_steps_mean"]),
+            "final_success": h[-1]["eval/success"],
+            "base_success": h[0]["eval/base_success"],
+            "base_policy_sha256": digest,
+            "train_success": h[-1]["train/cumulative_episode_success"],
+            "curve": [[x["env_steps_mean"], float(np.mean(x["eval/success"])), _stderr(x["eval/success"])] for x in h],
+            "train_curve": _train_curve(h),
+            "batched_with": [c.method for c in cfgs if c.method != r.cfg.method],
+            "wall_s": wall,
+        }
+        checkpoint.write_json(r.dir / "summary.json", summary)
+        summaries.append(summary)
+    return summaries
+
+
+def _train_curve(history: list[dict]) -> list[list[float]]:
+    """[env_steps, mean, stderr] of the windowed training-episode success over the seeds where
+    episodes ended (rows where none did are left out)."""
+    out = []
+    for h in history:
+        x = [v for v in h.get("train/episode_success", []) if v is not None]
+        if x:
+            out.append([h["env_steps_mean"], float(np.mean(x)), _stderr(x)])
+    return out
 
 
 def _stderr(x) -> float:
@@ -257,14 +361,22 @@ def _stderr(x) -> float:
     return float(x.std(ddof=1) / np.sqrt(len(x))) if len(x) > 1 else 0.0
 
 
-def _record(iteration: int, ts: TrainState, metrics: dict[str, Any]) -> dict[str, Any]:
-    steps = np.asarray(ts.env_steps)
+def _record(iteration: int, ts: TrainState, metrics: dict[str, Any], prev: dict | None = None) -> dict[str, Any]:
+    """One metrics row per seed; `train/episode_success` is the success rate of the training
+    episodes that ended since `prev` (the previous row), None for a seed where none ended."""
+    steps, episodes, successes = (np.asarray(x) for x in (ts.env_steps, ts.episodes, ts.successes))
+    prev_e = np.asarray((prev or {}).get("train/episodes", np.zeros_like(episodes)))
+    prev_s = np.asarray((prev or {}).get("train/successes", np.zeros_like(successes)))
+    window = episodes - prev_e
     rec = {
         "iteration": iteration,
         "env_steps": steps.tolist(),
         "env_steps_mean": float(steps.mean()),
         "train/transitions": np.asarray(ts.transitions).tolist(),
-        "train/cumulative_episode_success": (np.asarray(ts.successes) / np.maximum(np.asarray(ts.episodes), 1)).tolist(),
+        "train/episodes": episodes.tolist(),
+        "train/successes": successes.tolist(),
+        "train/cumulative_episode_success": (successes / np.maximum(episodes, 1)).tolist(),
+        "train/episode_success": [float(x) if w > 0 else None for x, w in zip((successes - prev_s) / np.maximum(window, 1), window)],
     }
     rec.update(metrics)
     return json.loads(json.dumps(rec, default=float))
@@ -277,14 +389,15 @@ def evaluate_run(run_dir: str | Path, episodes: int) -> dict:
     if not cfg_path.exists():
         raise FileNotFoundError(f"{run_dir} has no config.json; is it a finetuning run directory?")
     cfg = presets.config_from_dict(json.loads(cfg_path.read_text())["config"])
-    env, spec, policy = setup(cfg)
+    env, spec, policy, scales = setup_batch([cfg])
     seeds = jnp.asarray(cfg.seeds, jnp.int32)
     template = jax.vmap(lambda s: init_state(cfg, env, spec, s))(seeds)
     ts, meta = checkpoint.load(run_dir / "checkpoint.msgpack", template, config=cfg)
     _, _, eval_j = _block_fns(env, spec, 1, episodes)
     keys = jax.vmap(lambda s: jax.random.fold_in(jax.random.PRNGKey(s), 12345))(seeds)
-    trained = np.asarray(eval_j(policy, ts.agent, keys, "mean"))
-    base = np.asarray(eval_j(policy, ts.agent, keys, "base"))
+    rtc_scale = jnp.asarray(np.repeat(scales, len(cfg.seeds)))
+    trained = np.asarray(eval_j(policy, ts.agent, keys, rtc_scale, "mean"))
+    base = np.asarray(eval_j(policy, ts.agent, keys, rtc_scale, "base"))
     return {
         "run_dir": str(run_dir), "method": cfg.method, "iteration": meta["iteration"], "episodes": episodes,
         "env_steps": np.asarray(ts.env_steps).tolist(), "eval/success": trained.tolist(),

@@ -59,6 +59,10 @@ class KinetixConfig:
     dense_reward: bool = False
     """Add kinetix-env 3.x's dense distance-shaping term (scale from the level, 0.1) to the sparse
     +1 goal / -1 hazard reward. Off for RL finetuning, on for the PPO expert."""
+    dense_scale: float | None = None
+    """Scale of the dense term when `dense_reward` is on; None uses the level's own (0.1). A larger
+    scale makes progress towards the goal outweigh the -1 hazard, which PPO otherwise learns to
+    avoid by standing still (l/mjc_walker, l/car_launch)."""
     action_noise: float = 0.0
     """Std of Gaussian noise added to every action before the env clips it (0.1 in the RTC pipeline:
     data collection, BC training and evaluation)."""
@@ -195,6 +199,8 @@ class KinetixEnv:
         state = _canonical(state)
         sparse = jnp.asarray(sparse, jnp.float32)
         reward = sparse
+        if self.config.dense_scale is not None:
+            dense_scale = self.config.dense_scale
         if self.config.dense_reward and dense_scale != 0.0:
             delta = jnp.nan_to_num(-(kinfo["distance"] - prev_distance) * dense_scale, nan=0.0, posinf=0.0, neginf=0.0)
             reward = reward + jnp.where(prev_distance == -1.0, 0.0, delta)

@@ -60,51 +60,52 @@ def _exit_with_parent(parent: int) -> None:
     threading.Thread(target=watch, daemon=True).start()
 
 
-def _finetune_one(cfg: presets.FinetuneConfig, run_dir: str, resume: bool, progress: bool) -> dict:
-    return train.finetune(cfg, run_dir, resume=resume, progress=progress)
+def _finetune_group(cfgs, run_dirs, resume: bool, progress: bool) -> list[dict]:
+    return train.finetune_batch(cfgs, run_dirs, resume=resume, progress=progress)
 
 
 def run_methods(
     cfg: presets.FinetuneConfig, methods, out_dir: Path, resume: bool = True, progress: bool = True, workers: int = 1,
-    ray_address: str | None = None,
+    ray_address: str | None = None, batch_methods: bool = True,
 ) -> dict:
     """Finetune every method (all seeds batched) under `out_dir/<method>`; returns their summaries.
 
-    With `workers > 1` methods run in that many local processes (one XLA CPU client each); with
-    `ray_address` ("auto", "ray://host:port", or "local" for a local Ray) they run as Ray tasks,
-    one CPU per method (`out_dir` must then be on a file system the workers share).
+    With `batch_methods` the methods that have equal shapes (`train.batch_groups`: dsrl with
+    dsrl_rtc, arli with arli_rtc) share one compiled program, each still with its own run directory;
+    every group is one job. With `workers > 1` jobs run in that many local processes (one XLA CPU
+    client each); with `ray_address` ("auto", "ray://host:port", or "local" for a local Ray) they run
+    as Ray tasks, one CPU each (`out_dir` must then be on a file system the workers share).
     """
-    configs = {m: dataclasses.replace(cfg, method=m) for m in methods}
+    groups = train.batch_groups(cfg, methods) if batch_methods else [[m] for m in methods]
+    jobs = [([dataclasses.replace(cfg, method=m) for m in g], [str(Path(out_dir) / m) for m in g]) for g in groups]
     results = {}
 
-    def report(m):
-        f = results[m]["final_success"]
-        print(f"  {m:<13} final success {np.mean(f):.3f} ± {stderr(f):.3f}  (base {np.mean(results[m]['base_success']):.3f})", flush=True)
+    def report(group, summaries):
+        for m, r in zip(group, summaries):
+            results[m] = r
+            f = r["final_success"]
+            print(f"  {m:<13} final success {np.mean(f):.3f} ± {stderr(f):.3f}  (base {np.mean(r['base_success']):.3f})", flush=True)
 
     if ray_address is not None:
         import ray
 
         ray.init(address=None if ray_address == "local" else ray_address, ignore_reinit_error=True)
-        task = ray.remote(num_cpus=1)(_finetune_one)
-        refs = {m: task.remote(c, str(Path(out_dir).resolve() / m), resume, False) for m, c in configs.items()}
-        for m, ref in refs.items():
-            results[m] = ray.get(ref)
-            report(m)
-        return results
-    if workers <= 1:
-        for m, c in configs.items():
-            results[m] = _finetune_one(c, str(out_dir / m), resume, progress)
-            report(m)
-        return results
-    import concurrent.futures as cf
-    import multiprocessing as mp
+        task = ray.remote(num_cpus=1)(_finetune_group)
+        refs = [task.remote(c, [str(Path(d).resolve()) for d in dirs], resume, False) for c, dirs in jobs]
+        for g, ref in zip(groups, refs):
+            report(g, ray.get(ref))
+    elif workers <= 1:
+        for g, (c, dirs) in zip(groups, jobs):
+            report(g, _finetune_group(c, dirs, resume, progress))
+    else:
+        import concurrent.futures as cf
+        import multiprocessing as mp
 
-    with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_exit_with_parent,
-                                initargs=(os.getpid(),)) as pool:
-        futures = {pool.submit(_finetune_one, c, str(out_dir / m), resume, False): m for m, c in configs.items()}
-        for fut in cf.as_completed(futures):
-            results[futures[fut]] = fut.result()
-            report(futures[fut])
+        with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_exit_with_parent,
+                                    initargs=(os.getpid(),)) as pool:
+            futures = {pool.submit(_finetune_group, c, dirs, resume, False): i for i, (c, dirs) in enumerate(jobs)}
+            for fut in cf.as_completed(futures):
+                report(groups[futures[fut]], fut.result())
     return {m: results[m] for m in methods}
 
 
@@ -119,6 +120,7 @@ def summarise(benchmark: str, cfg: presets.FinetuneConfig, results: dict, base_b
             "base_success": float(np.mean(r["base_success"])),
             "train_success_per_seed": [float(x) for x in r.get("train_success", [])],
             "curve": r["curve"],
+            "train_curve": r.get("train_curve", []),
         }
     return {
         "benchmark": benchmark,
@@ -143,26 +145,30 @@ def table(summary: dict) -> str:
 
 
 def plot(summary: dict, path: Path, title: str) -> None:
-    """Success vs environment steps per method (mean over seeds), and base success vs delay."""
+    """Evaluation success vs environment steps per method (mean over seeds), the success of the
+    training episodes (pi_rl sampling its noise) when recorded, and base success vs delay."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    has_delay = bool(summary.get("base_success_by_delay"))
-    fig, axes = plt.subplots(1, 2 if has_delay else 1, figsize=(11 if has_delay else 6, 4), squeeze=False)
-    ax = axes[0, 0]
-    for m, r in summary["methods"].items():
-        c = np.asarray(r["curve"], float)
-        ax.plot(c[:, 0], c[:, 1], label=m, lw=2 if m.startswith("arli") else 1.3)
-    plots.style(ax, "environment steps", "success rate",
-                f"{title}: d={summary['d']}, d_rl={summary['d_rl']}, {len(summary['seeds'])} seeds")
-    if has_delay:
-        ax = axes[0, 1]
-        delays = sorted(summary["base_success_by_delay"], key=int)
-        for k in ("async", "rtc", "sync"):
-            ax.plot([int(d) for d in delays], [summary["base_success_by_delay"][d][k] for d in delays], "o-", label=k)
-        plots.style(ax, "inference delay d (steps)", "base policy success", "base policy under delay")
+    methods = summary["methods"]
+    panels = ["eval"] + (["train"] if any(r.get("train_curve") for r in methods.values()) else [])
+    panels += ["delay"] if summary.get("base_success_by_delay") else []
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 4), squeeze=False)
+    head = f"d={summary['d']}, d_rl={summary['d_rl']}, {len(summary['seeds'])} seeds"
+    for ax, panel in zip(axes[0], panels):
+        if panel == "delay":
+            delays = sorted(summary["base_success_by_delay"], key=int)
+            for k in ("async", "rtc", "sync"):
+                ax.plot([int(d) for d in delays], [summary["base_success_by_delay"][d][k] for d in delays], "o-", label=k)
+            plots.style(ax, "inference delay d (steps)", "base policy success", "base policy under delay")
+            continue
+        for m, r in methods.items():
+            c = np.asarray(r["curve" if panel == "eval" else "train_curve"], float).reshape(-1, 3)
+            ax.plot(c[:, 0], c[:, 1], label=m, lw=2 if m.startswith("arli") else 1.3)
+        label = "evaluation success (mean noise)" if panel == "eval" else "training-episode success"
+        plots.style(ax, "environment steps", label, f"{title}: {head}" if panel == "eval" else "while training (sampled noise)")
     plots.save(fig, path)
 
 

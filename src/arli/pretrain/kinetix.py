@@ -46,6 +46,9 @@ class PretrainConfig:
     demonstrating, so that its demonstrations' chunks stay valid under an inference delay up to k;
     the demonstrations record the undelayed s_t, and stage outputs go to <level>_k<k>/. 0: the RTC
     pipeline's plain expert, whose chunks collapse under delay on reactive levels."""
+    expert_dense_scale: float | None = None
+    """Scale of the expert's dense distance reward (None: the level's 0.1). Where PPO learns to stand
+    still to avoid the hazard (l/mjc_walker) a larger scale (1.0) makes progress pay."""
     bc_epochs: int = 5
     """BC epochs (deliberately early, as ARLI's base policy)."""
     bc_hidden: int = 256
@@ -62,7 +65,9 @@ class PretrainConfig:
 
 def _level_dir(cfg: PretrainConfig) -> Path:
     name = cfg.level.replace("/", "_").replace(".json", "")
-    return Path(cfg.work_dir) / (f"{name}_k{cfg.expert_obs_delay}" if cfg.expert_obs_delay else name)
+    name += f"_k{cfg.expert_obs_delay}" if cfg.expert_obs_delay else ""
+    name += f"_dense{cfg.expert_dense_scale:g}" if cfg.expert_dense_scale is not None else ""
+    return Path(cfg.work_dir) / name
 
 
 def _expert_env(cfg: PretrainConfig, **kinetix):
@@ -79,11 +84,12 @@ def pretrain(cfg: PretrainConfig) -> Path:
     expert_path, demos_path, policy_path = out / "expert.msgpack", out / "demos.npz", out / "policy.msgpack"
     t0 = time.time()
     if not expert_path.exists():
-        env = _expert_env(cfg, dense_reward=True)
+        env = _expert_env(cfg, dense_reward=True, dense_scale=cfg.expert_dense_scale)
         print(f"[1/3] PPO expert on {cfg.level} (observation delay {cfg.expert_obs_delay}): {cfg.ppo.total_timesteps} steps")
         model, history = ppo.train_ppo(env, cfg.ppo, cfg.seed, log_fn=ppo.jsonl_logger(str(expert_path) + ".jsonl"))
         result = ppo.evaluate(_expert_env(cfg), model, 256, seed=cfg.seed + 1)
-        meta = {"env": {"level": cfg.level, "max_steps": 256, "obs_delay": cfg.expert_obs_delay}, "seed": cfg.seed,
+        meta = {"env": {"level": cfg.level, "max_steps": 256, "obs_delay": cfg.expert_obs_delay,
+                        "dense_scale": cfg.expert_dense_scale}, "seed": cfg.seed,
                 "env_steps": history["env_steps"][-1], **result}
         ppo.save_expert(expert_path, model, cfg.ppo, meta)
         print(json.dumps(result))

@@ -248,8 +248,14 @@ def run_cycle(
     carry: Carry,
     key: jax.Array,
     auto_reset: bool = True,
+    rtc_scale: jax.Array | float = 1.0,
 ) -> tuple[Carry, Transition, jax.Array, dict[str, jax.Array]]:
-    """One decision cycle for one environment -> (carry, transition, transition_valid, stats)."""
+    """One decision cycle for one environment -> (carry, transition, transition_valid, stats).
+
+    `rtc_scale` multiplies the RTC prefix weights (with `spec.rtc` set): 1 guides, 0 denoises
+    exactly as without guidance (the correction is then 0), so runs with and without RTC can share
+    one compiled program with a per-run value.
+    """
     T = spec.timing
     H, d, e, L, n_pre = T.H, T.d, T.e, T.cycle_length, T.rl_offset
     A = env.action_dim
@@ -262,7 +268,7 @@ def run_cycle(
         guidance = None
         if spec.rtc is not None:
             prefix = rtc.prefix_weights(H, d, e, spec.rtc.schedule, spec.rtc.end)
-            guidance = rtc.Guidance(target=cur_committed, weights=prefix * cur_valid, beta=spec.rtc.beta)
+            guidance = rtc.Guidance(target=cur_committed, weights=prefix * cur_valid * rtc_scale, beta=spec.rtc.beta)
         context = policy.encode(carry.obs_b)
         return s_rl, w, flow.denoise(policy, context, dsrl.to_chunk_noise(w, spec.noise, H, A), guidance)
 
@@ -356,6 +362,7 @@ def evaluate(
     act_mode: ActMode,
     key: jax.Array,
     num_episodes: int,
+    rtc_scale: jax.Array | float = 1.0,
 ) -> jax.Array:
     """Success rate over `num_episodes` fresh episodes (one jitted program; vmappable)."""
     n_cycles = -(-env.max_steps // spec.timing.cycle_length) + 2
@@ -365,7 +372,7 @@ def evaluate(
     def body(carries, k):
         keys = jax.random.split(k, num_episodes)
         carries, _, _, stats = jax.vmap(
-            lambda c, kk: run_cycle(env, spec, policy, agent, act_mode, c, kk, auto_reset=False)
+            lambda c, kk: run_cycle(env, spec, policy, agent, act_mode, c, kk, auto_reset=False, rtc_scale=rtc_scale)
         )(carries, keys)
         return carries, stats["successes"]
 
