@@ -49,6 +49,7 @@ def test_step_compiles_once_and_dense_reward():
     once over many steps although the package's state changes `last_distance`'s weak type."""
     sparse = make_kinetix(KinetixConfig())
     dense = make_kinetix(KinetixConfig(dense_reward=True))
+    dense10 = make_kinetix(KinetixConfig(dense_reward=True, dense_scale=1.0))
     kenv, params, *_ = _load(resolve_level("l/mjc_swimmer"), 256)
     package_params = params.replace(dense_reward_scale=0.1)  # the level's own scale
     traces = []
@@ -58,15 +59,16 @@ def test_step_compiles_once_and_dense_reward():
         traces.append(1)
         s, obs, r_sparse, done, info = sparse.step(state, action, key)
         _, _, r_dense, _, _ = dense.step(state, action, key)
+        _, _, r_dense10, _, _ = dense10.step(state, action, key)
         _, _, r_package, _, _ = kenv.step_env(key, state, action, package_params)
-        return s, obs, r_sparse, r_dense, r_package, done, info
+        return s, obs, r_sparse, (r_dense, r_dense10), r_package, done, info
 
     state, obs = sparse.reset(jax.random.PRNGKey(0))
     rewards = []
     for i in range(6):
         action = jnp.array([1.0, -1.0, 0.5, 0.0, 0.0, 0.0]) * math.sin(i / 2 + 0.3)
         state, obs, rs, rd, rp, done, info = step(state, action, jax.random.PRNGKey(i))
-        rewards.append((float(rs), float(rd), float(rp)))
+        rewards.append((float(rs), float(rd[0]), float(rp), float(rd[1])))
         assert not bool(done) and not bool(info["success"]) and not bool(info["truncated"])
     # a time-out: the step that reaches max_steps ends the episode as truncated (same compiled step)
     state = state.replace(timestep=jnp.int32(sparse.max_steps - 1))
@@ -74,10 +76,11 @@ def test_step_compiles_once_and_dense_reward():
     assert bool(done) and bool(info["truncated"]) and not bool(info["success"])
     assert len(traces) == 1 and step._cache_size() == 1
     assert obs.shape == (679,) and bool(jnp.all(jnp.isfinite(obs)))
-    rs, rd, rp = map(np.array, zip(*rewards))
+    rs, rd, rp, rd10 = map(np.array, zip(*rewards))
     assert np.all(rs == 0.0)  # sparse: no goal / hazard contact yet
     assert rd[0] == 0.0 and np.any(rd[1:] != 0.0)  # dense: skipped on the first step, then non-zero
     np.testing.assert_allclose(rd, rp, atol=1e-7)  # equals kinetix-env's own dense reward
+    np.testing.assert_allclose(rd10, 10 * rd, rtol=1e-5, atol=1e-8)  # dense_scale 1.0 overrides the level's 0.1
 
 
 # ---------------------------------------------------------------- PPO
