@@ -3,12 +3,15 @@
     python benchmarks/kinetix_base.py [--levels l/mjc_swimmer ...] [--episodes 512]
 
 Writes results/kinetix/base/summary.json and summary.png. The RTC pipeline evaluated 2048
-episodes per point; the CPU default here is 512 (stated in the file).
+episodes per point; the CPU default here is 512 (stated in the file). Levels of an earlier
+summary.json with the same episode count are kept, so levels can be measured one call at a time;
+each level records its command and the SHA-256 of the policy file it measured.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import sys
 from pathlib import Path
@@ -43,6 +46,12 @@ def main() -> None:
     args = p.parse_args()
     out = {"benchmark": "kinetix_base", "command": "python " + " ".join(sys.argv), "machine": machine(),
            "episodes": args.episodes, "e": 4, "H": 8, "noise": "repeated N(0, I)", "levels": {}, "missing": []}
+    outdir = Path(args.out)
+    previous = json.loads((outdir / "summary.json").read_text()) if (outdir / "summary.json").exists() else {}
+    if previous.get("episodes") == args.episodes:  # keep the other levels of an earlier call
+        out["levels"] = {k: {"command": previous.get("command"), **v}
+                         for k, v in previous.get("levels", {}).items() if k not in args.levels}
+        out["missing"] = [m for m in previous.get("missing", []) if m["level"] not in args.levels]
     for level in args.levels:
         env = f"kinetix/{level}"
         try:
@@ -54,9 +63,10 @@ def main() -> None:
         success = _from_pretrain(Path(args.pretrain_dir), level, path, args.episodes)
         if success is None:
             success = base_success_by_delay(cfg, range(5), args.episodes)
-        out["levels"][level] = {"policy": path.name, "success": success}
+        out["levels"][level] = {"policy": path.name, "policy_sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
+                                "command": out["command"], "success": success}
         print(level, out["levels"][level]["success"], flush=True)
-    outdir = Path(args.out)
+    out["missing"] = [m for m in out["missing"] if m["level"] not in out["levels"]]
     checkpoint.write_json(outdir / "summary.json", out)
     import matplotlib
 

@@ -8,13 +8,15 @@ d = 4, d_rl = 1, e = 4, H = 8; evaluation over the preset's eval_episodes (50, a
 pi_rl's mean noise; `train_success_per_seed` is the success rate of all episodes played while
 training (warm-up included, pi_rl sampling its noise). Writes summary.json (schema in the README)
 and one plot per task; runs go to runs/bench_kinetix/<preset>/<task>/<method>/ and resume when
-interrupted.
+interrupted. Tasks of an earlier summary.json in --out with the same preset and seeds are kept, so
+tasks can be run one call at a time; every task records its own env_steps and command.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import sys
 import time
 from pathlib import Path
@@ -25,6 +27,15 @@ from arli import checkpoint, presets
 from arli.experiments import compare
 
 METHODS = ("dsrl", "dsrl_rtc", "arli", "arli_rtc", "residual")
+
+
+def _base(methods: dict) -> dict:
+    """The task's base success: naive asynchronous execution (what dsrl, arli and residual start
+    from) and with RTC (what the *_rtc methods start from)."""
+    plain = [r["base_success"] for m, r in methods.items() if not m.endswith("_rtc")]
+    rtc = [r["base_success"] for m, r in methods.items() if m.endswith("_rtc")]
+    return {"base_success": float(np.mean(plain)) if plain else None,
+            "base_success_rtc": float(np.mean(rtc)) if rtc else None}
 
 
 def main() -> None:
@@ -53,6 +64,16 @@ def main() -> None:
                "machine": compare.machine(), "seeds": list(cfg.seeds), "env_steps": cfg.env_steps,
                "d": cfg.timing.d, "d_rl": cfg.timing.d_rl, "tasks": {}}
     out = Path(args.out)
+    previous = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else {}
+    if previous.get("preset") == args.preset and previous.get("seeds") == summary["seeds"]:
+        # keep the other tasks of an earlier call (same preset and seeds); each task records its own budget
+        for task, rec in previous.get("tasks", {}).items():
+            rec.setdefault("env_steps", previous.get("env_steps"))
+            rec.setdefault("command", previous.get("command"))
+            for r in rec["methods"].values():
+                r.setdefault("base_success", r["curve"][0][1])  # the first curve point is the base policy
+            rec.update(_base(rec["methods"]))
+            summary["tasks"][task] = rec
     for task in args.tasks:
         tcfg = dataclasses.replace(cfg, env=f"kinetix/{task}")
         runs = Path("runs/bench_kinetix") / args.preset / task.replace("/", "_")
@@ -60,11 +81,12 @@ def main() -> None:
                                   batch_methods=args.batch_methods)
         s = compare.summarise("kinetix", tcfg, results, None)
         summary["tasks"][task] = {
-            "base_success": float(np.mean([r["base_success"] for r in s["methods"].values()])),
-            "methods": {m: {k: r[k] for k in ("final_success_mean", "final_success_stderr", "final_success_per_seed",
-                                   "train_success_per_seed", "curve")}
+            "env_steps": tcfg.env_steps, "command": summary["command"], "machine": summary["machine"],
+            "methods": {m: {k: r[k] for k in ("base_success", "final_success_mean", "final_success_stderr",
+                                               "final_success_per_seed", "train_success_per_seed", "curve", "train_curve")}
                         for m, r in s["methods"].items()},
         }
+        summary["tasks"][task].update(_base(summary["tasks"][task]["methods"]))
         compare.plot(s, out / f"{task.replace('/', '_')}.png", f"{task} ({args.preset})")
         summary["wall_s"] = time.time() - t0
         checkpoint.write_json(out / "summary.json", summary)

@@ -5,7 +5,9 @@ exists in the work directory, so an interrupted pipeline continues where it stop
 from the RTC pipeline (DESIGN.md section 3): a PPO expert (no RPO) for a few million steps instead
 of 65M that acts on a 4-step-old observation plus the 4 actions in flight (`expert_obs_delay`; a
 plain expert on `l/mjc_swimmer` solves 1.0 undelayed but 0.26 with one step of observation delay,
-and its BC chunks fail at d >= 2), 262k demonstration transitions instead of ~1M, and BC stopped
+and its BC chunks fail at d >= 2), on l/mjc_walker a dense distance reward at scale 1.0 instead of the
+level's 0.1 (`expert_dense_scale`; at 0.1 PPO learns to stand still, away from the hazard), 262k
+demonstration transitions instead of ~1M, and BC stopped
 early (5 epochs by default; ARLI used RTC's checkpoint after 5 of 32 epochs) so that the base
 policy leaves room for RL.
 """
@@ -113,7 +115,7 @@ def pretrain(cfg: PretrainConfig) -> Path:
             "env": f"kinetix/{cfg.level}", "expert": {k: v for k, v in expert_meta.items() if k.startswith("eval/")},
             "expert_env_steps": expert_meta.get("env_steps"), "demo_samples": int(data["obs"].shape[0]),
             "demo_expert_success": demo_stats.get("expert_success_rate"), "env_action_noise": cfg.env_action_noise,
-            "expert_obs_delay": cfg.expert_obs_delay, "bc_epochs": cfg.bc_epochs, "bc_loss": [float(x) for x in losses], "seed": cfg.seed,
+            "expert_obs_delay": cfg.expert_obs_delay, "expert_dense_scale": cfg.expert_dense_scale, "bc_epochs": cfg.bc_epochs, "bc_loss": [float(x) for x in losses], "seed": cfg.seed,
             "obs_varying_features": demos_mod.varying_features(data["obs"]),
             "pipeline_wall_s": time.time() - t0,
         }
@@ -130,7 +132,8 @@ def model_card(policy_path: Path, success_by_delay: dict, episodes: int) -> str:
     )
     return f"""# Base policy for {meta.get('env')}
 
-- Expert: PPO (2x256 tanh MLPs, dense distance reward on), {meta.get('expert_env_steps')} env steps, acting on
+- Expert: PPO (2x256 tanh MLPs, dense distance reward on at scale {meta.get('expert_dense_scale') or "0.1 (the level's)"}),
+  {meta.get('expert_env_steps')} env steps, acting on
   (s_(t-k), a_(t-k:t)) with observation delay k = {meta.get('expert_obs_delay', 0)};
   deterministic solve rate {meta.get('expert', {}).get('eval/solve_rate')} over 256 episodes (sparse reward).
 - Demonstrations: {meta.get('demo_samples')} chunks (H = 8) from successful expert episodes with Gaussian
