@@ -107,6 +107,29 @@ def test_ppo_toy_runs_and_saves(tmp_path):
     assert cfg2 == cfg and meta == {"env": {"level": "toy"}}
 
 
+def test_ppo_interrupted_then_resumed_ends_as_uninterrupted(tmp_path):
+    env, cfg = ToyEnv(fall_steps=8), _tiny_ppo(hidden=16, total_timesteps=640)
+    ref, h_ref = ppo.train_ppo(env, cfg, seed=2, progress=False)
+    rows = []
+
+    def stop_after_three(row):
+        rows.append(row)
+        if len(rows) == 3:
+            raise KeyboardInterrupt
+
+    ckpt = tmp_path / "ppo.ckpt"
+    with pytest.raises(KeyboardInterrupt):
+        ppo.train_ppo(env, cfg, seed=2, progress=False, log_fn=stop_after_three, checkpoint_path=ckpt, checkpoint_every=2)
+    rows.clear()
+    model, h = ppo.train_ppo(env, cfg, seed=2, progress=False, log_fn=rows.append, checkpoint_path=ckpt, checkpoint_every=2)
+    assert [r["iteration"] for r in rows] == list(range(5))  # saved rows replayed, then the rest
+    assert h["train/policy_loss"] == h_ref["train/policy_loss"] and h["env_steps"] == h_ref["env_steps"]
+    obs = jnp.linspace(-1, 1, 12).reshape(3, 4)
+    np.testing.assert_array_equal(model.mean_action(obs), ref.mean_action(obs))
+    with pytest.raises(ValueError, match="different config"):
+        ppo.train_ppo(env, cfg, seed=3, progress=False, checkpoint_path=ckpt)
+
+
 def test_gae_matches_loop():
     rng = np.random.default_rng(0)
     T, N = 7, 3

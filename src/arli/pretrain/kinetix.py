@@ -88,12 +88,15 @@ def pretrain(cfg: PretrainConfig) -> Path:
     if not expert_path.exists():
         env = _expert_env(cfg, dense_reward=True, dense_scale=cfg.expert_dense_scale)
         print(f"[1/3] PPO expert on {cfg.level} (observation delay {cfg.expert_obs_delay}): {cfg.ppo.total_timesteps} steps")
-        model, history = ppo.train_ppo(env, cfg.ppo, cfg.seed, log_fn=ppo.jsonl_logger(str(expert_path) + ".jsonl"))
+        ckpt = out / "expert.ckpt.msgpack"  # an interrupted expert continues from here
+        model, history = ppo.train_ppo(env, cfg.ppo, cfg.seed, log_fn=ppo.jsonl_logger(str(expert_path) + ".jsonl"),
+                                       checkpoint_path=ckpt)
         result = ppo.evaluate(_expert_env(cfg), model, 256, seed=cfg.seed + 1)
         meta = {"env": {"level": cfg.level, "max_steps": 256, "obs_delay": cfg.expert_obs_delay,
                         "dense_scale": cfg.expert_dense_scale}, "seed": cfg.seed,
                 "env_steps": history["env_steps"][-1], **result}
         ppo.save_expert(expert_path, model, cfg.ppo, meta)
+        ckpt.unlink(missing_ok=True)
         print(json.dumps(result))
     expert, _, expert_meta = ppo.load_expert(expert_path)
     if not demos_path.exists():

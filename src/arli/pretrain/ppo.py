@@ -277,7 +277,7 @@ def _shard_envs(runner: Runner, num_envs: int) -> Runner:
 
 def train_ppo(
     env, config: PPOConfig = PPOConfig(), seed: int = 0, log_fn: Callable[[dict], None] | None = None,
-    progress: bool = True,
+    progress: bool = True, checkpoint_path: str | os.PathLike | None = None, checkpoint_every: int = 16,
 ) -> tuple[ActorCritic, dict[str, list[float]]]:
     """Train a PPO expert on `env` -> (ActorCritic, history: one entry per iteration in every list).
 
@@ -285,7 +285,14 @@ def train_ppo(
     excluded: the iteration is compiled ahead of time), `train/episode_return` and
     `train/solve_rate` (over episodes completed in that iteration; NaN when none completed),
     `train/episodes`, losses. `log_fn(row)` is called after every iteration (e.g. `jsonl_logger`).
+
+    With `checkpoint_path` the whole runner (parameters, optimizer, environments, keys) and the
+    history are saved there atomically every `checkpoint_every` iterations and at the end; a call
+    that finds the file continues from it (same config and seed required) and replays the saved
+    history rows to `log_fn` first, so an interrupted expert loses at most `checkpoint_every`
+    iterations and ends with the same numbers as an uninterrupted one.
     """
+    from arli import checkpoint
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
     rng = jax.random.PRNGKey(seed)
@@ -297,16 +304,31 @@ def train_ppo(
         params, tx.init(params), env_state, obs, jnp.zeros(config.num_envs, jnp.float32),
         jnp.zeros(config.num_envs, jnp.int32), jax.random.fold_in(rng, 2),
     )
+    history: dict[str, list[float]] = {}
+    start = 0
+    record = {"ppo": config, "seed": seed}
+    if checkpoint_path is not None and os.path.exists(checkpoint_path):
+        runner, meta = checkpoint.load(checkpoint_path, runner, config=_Record(json.dumps(record, default=str)))
+        start, history = meta["iteration"], meta["history"]
+        for i in range(start):
+            if log_fn is not None:
+                log_fn({k: v[i] for k, v in history.items()})
+
+    def save(runner, it):
+        if checkpoint_path is not None:
+            host = jax.device_get(runner)
+            checkpoint.save(checkpoint_path, host, {"iteration": it, "history": history},
+                            config=_Record(json.dumps(record, default=str)))
+
     runner = _shard_envs(runner, config.num_envs)
     t0 = time.perf_counter()
     iteration = jax.jit(make_iteration(env, config, graphdef, tx), donate_argnums=0).lower(runner).compile()
     compile_s = time.perf_counter() - t0
-    history: dict[str, list[float]] = {}
     columns = [TextColumn("[bold]PPO"), BarColumn(), TextColumn("{task.completed}/{task.total} it"),
                TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TimeRemainingColumn()]
     with Progress(*columns, disable=not progress) as bar:
-        task = bar.add_task("ppo", total=config.num_iterations, info=f"compiled in {compile_s:.0f}s")
-        for it in range(config.num_iterations):
+        task = bar.add_task("ppo", total=config.num_iterations, completed=start, info=f"compiled in {compile_s:.0f}s")
+        for it in range(start, config.num_iterations):
             t = time.perf_counter()
             runner, metrics = iteration(runner)
             metrics = jax.device_get(metrics)
@@ -322,8 +344,17 @@ def train_ppo(
                 f"steps {row['env_steps'] / 1e6:.2f}M  solve {row['train/solve_rate']:.2f}  "
                 f"ret {row['train/episode_return']:.3f}  {row['train/steps_per_s']:.0f} st/s"
             ))
+            if (it + 1) % checkpoint_every == 0 or it + 1 == config.num_iterations:
+                save(runner, it + 1)
     params = jax.tree_util.tree_map(jnp.asarray, jax.device_get(runner.params))  # one device, uncommitted
     return nnx.merge(graphdef, params), history
+
+
+@dataclasses.dataclass(frozen=True)
+class _Record:
+    """What a PPO checkpoint must match to be resumed (the config and seed, as JSON)."""
+
+    run: str
 
 
 def jsonl_logger(path: str | os.PathLike) -> Callable[[dict], None]:
