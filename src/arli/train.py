@@ -230,6 +230,43 @@ class _Run:
     def metrics(self) -> Path:
         return self.dir / "metrics.jsonl"
 
+    def take(self, tree):
+        """This run's rows of a batched pytree."""
+        return jax.tree_util.tree_map(lambda x: x[self.rows], tree)
+
+
+def _open_runs(runs: list[_Run], template: TrainState, resume: bool, digest: str) -> tuple[TrainState, int | None]:
+    """Each run's checkpoint (resume) or fresh state, stacked into one batched state, and the
+    iteration they stopped at (None: all fresh). Runs of one batch must stop at the same point."""
+    parts, done = [], set()
+    for r in runs:
+        if resume and r.ckpt.exists():
+            part, meta = checkpoint.load(r.ckpt, r.take(template), config=r.cfg, may_differ=RESUMABLE_CHANGES)
+            if meta.get("base_policy_sha256", digest) != digest:
+                raise ConfigError(
+                    f"{r.dir} was trained on another base policy file than "
+                    f"{registry.base_policy_path(r.cfg.env, r.cfg.base_policy)} holds now; pass the original with "
+                    "--base-policy or start a new run directory"
+                )
+            done.add(meta["iteration"])
+            r.history = checkpoint.read_jsonl(r.metrics, max_iteration=meta["iteration"])
+        else:
+            if resume and r.dir.exists():
+                print(f"no checkpoint in {r.dir}; starting a new run")
+            elif r.ckpt.exists():
+                raise ConfigError(f"{r.dir} already holds a run; pass --resume to continue it or choose another --run-dir")
+            part = r.take(template)
+            done.add(None)
+        parts.append(part)
+        r.dir.mkdir(parents=True, exist_ok=True)
+        checkpoint.write_json(r.dir / "config.json", checkpoint.config_record(r.cfg))
+    if len(done) > 1:
+        raise ConfigError(
+            f"runs {[str(r.dir) for r in runs]} stopped at different points ({sorted(map(str, done))}) and cannot "
+            "continue as one batch; resume them separately (--no-batch-methods)"
+        )
+    return jax.tree_util.tree_map(lambda *x: jnp.concatenate(x), *parts), done.pop()
+
 
 def finetune_batch(cfgs, run_dirs, resume: bool = False, progress: bool = True) -> list[dict]:
     """Finetune several methods of equal shapes (`batch_groups`) and all their seeds in one compiled
@@ -245,43 +282,14 @@ def finetune_batch(cfgs, run_dirs, resume: bool = False, progress: bool = True) 
     seeds = jnp.asarray(cfg.seeds * len(runs), jnp.int32)
     rtc_scale = jnp.asarray(np.repeat(scales, S))
     eval_key = lambda i: jax.vmap(lambda s: jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(s), 99), i))(seeds)
-    rows = lambda tree, r: jax.tree_util.tree_map(lambda x: x[r.rows], tree)
     digest = base_policy_digest(cfg)
     template = jax.vmap(lambda s: init_state(cfg, env, spec, s))(seeds)
 
     def save(ts, it):
         for r in runs:
-            checkpoint.save(r.ckpt, rows(ts, r), {"iteration": it, "base_policy_sha256": digest}, config=r.cfg)
+            checkpoint.save(r.ckpt, r.take(ts), {"iteration": it, "base_policy_sha256": digest}, config=r.cfg)
 
-    parts, done = [], set()
-    for r in runs:
-        if resume and r.ckpt.exists():
-            part, meta = checkpoint.load(r.ckpt, rows(template, r), config=r.cfg, may_differ=RESUMABLE_CHANGES)
-            if meta.get("base_policy_sha256", digest) != digest:
-                raise ConfigError(
-                    f"{r.dir} was trained on another base policy file than "
-                    f"{registry.base_policy_path(cfg.env, cfg.base_policy)} holds now; pass the original with "
-                    "--base-policy or start a new run directory"
-                )
-            done.add(meta["iteration"])
-            r.history = checkpoint.read_jsonl(r.metrics, max_iteration=meta["iteration"])
-        else:
-            if resume and r.dir.exists():
-                print(f"no checkpoint in {r.dir}; starting a new run")
-            elif r.ckpt.exists():
-                raise ConfigError(f"{r.dir} already holds a run; pass --resume to continue it or choose another --run-dir")
-            part = rows(template, r)
-            done.add(None)
-        parts.append(part)
-        r.dir.mkdir(parents=True, exist_ok=True)
-        checkpoint.write_json(r.dir / "config.json", checkpoint.config_record(r.cfg))
-    if len(done) > 1:
-        raise ConfigError(
-            f"runs {[str(r.dir) for r in runs]} stopped at different points ({sorted(map(str, done))}) and cannot "
-            "continue as one batch; resume them separately (--no-batch-methods)"
-        )
-    ts = jax.tree_util.tree_map(lambda *x: jnp.concatenate(x), *parts)
-    done_iters = done.pop()
+    ts, done_iters = _open_runs(runs, template, resume, digest)
     if done_iters is None:
         done_iters = 0
         warm_cycles = math.ceil(cfg.warmup_transitions / (cfg.num_envs * spec.transitions_per_cycle))
@@ -289,7 +297,7 @@ def finetune_batch(cfgs, run_dirs, resume: bool = False, progress: bool = True) 
         base = np.asarray(eval_j(policy, ts.agent, eval_key(0), rtc_scale, "base"))
         for r in runs:
             b = base[r.rows].tolist()
-            r.history = [_record(0, rows(ts, r), {"eval/success": b, "eval/base_success": b})]
+            r.history = [_record(0, r.take(ts), {"eval/success": b, "eval/base_success": b})]
     for r in runs:
         checkpoint.write_jsonl(r.metrics, r.history)
 
@@ -312,7 +320,7 @@ def finetune_batch(cfgs, run_dirs, resume: bool = False, progress: bool = True) 
                 for r in runs:
                     m = {k: np.asarray(v)[r.rows, -1].tolist() for k, v in metrics.items()}
                     m["eval/success"] = succ[r.rows].tolist()
-                    rec = _record(done_iters, rows(ts, r), m, r.history[-1] if r.history else None)
+                    rec = _record(done_iters, r.take(ts), m, r.history[-1] if r.history else None)
                     r.history.append(rec)
                     checkpoint.append_jsonl(r.metrics, rec)
                 save(ts, done_iters)
@@ -324,25 +332,28 @@ def finetune_batch(cfgs, run_dirs, resume: bool = False, progress: bool = True) 
     if done_iters == 0 or not all(r.ckpt.exists() for r in runs):
         save(ts, done_iters)
     wall = time.time() - t0
-    summaries = []
-    for r in runs:
-        h = r.history
-        summary = {
-            "method": r.cfg.method,
-            "seeds": list(cfg.seeds),
-            "env_steps": int(h[-1]["env_steps_mean"]),
-            "final_success": h[-1]["eval/success"],
-            "base_success": h[0]["eval/base_success"],
-            "base_policy_sha256": digest,
-            "train_success": h[-1]["train/cumulative_episode_success"],
-            "curve": [[x["env_steps_mean"], float(np.mean(x["eval/success"])), _stderr(x["eval/success"])] for x in h],
-            "train_curve": _train_curve(h),
-            "batched_with": [c.method for c in cfgs if c.method != r.cfg.method],
-            "wall_s": wall,
-        }
+    summaries = [_summary(r, [c.method for c in cfgs], digest, wall) for r in runs]
+    for r, summary in zip(runs, summaries):
         checkpoint.write_json(r.dir / "summary.json", summary)
-        summaries.append(summary)
     return summaries
+
+
+def _summary(run: _Run, batch: list[str], digest: str, wall_s: float) -> dict:
+    """A run's final summary: last evaluation, base success, curves (summary.json)."""
+    h = run.history
+    return {
+        "method": run.cfg.method,
+        "seeds": list(run.cfg.seeds),
+        "env_steps": int(h[-1]["env_steps_mean"]),
+        "final_success": h[-1]["eval/success"],
+        "base_success": h[0]["eval/base_success"],
+        "base_policy_sha256": digest,
+        "train_success": h[-1]["train/cumulative_episode_success"],
+        "curve": [[x["env_steps_mean"], float(np.mean(x["eval/success"])), _stderr(x["eval/success"])] for x in h],
+        "train_curve": _train_curve(h),
+        "batched_with": [m for m in batch if m != run.cfg.method],
+        "wall_s": wall_s,
+    }
 
 
 def _train_curve(history: list[dict]) -> list[list[float]]:
