@@ -306,9 +306,9 @@ def train_ppo(
     )
     history: dict[str, list[float]] = {}
     start = 0
-    record = {"ppo": config, "seed": seed}
+    record = _Record(json.dumps({"ppo": config, "seed": seed}, default=str))
     if checkpoint_path is not None and os.path.exists(checkpoint_path):
-        runner, meta = checkpoint.load(checkpoint_path, runner, config=_Record(json.dumps(record, default=str)))
+        runner, meta = checkpoint.load(checkpoint_path, runner, config=record)
         start, history = meta["iteration"], meta["history"]
         for i in range(start):
             if log_fn is not None:
@@ -317,8 +317,7 @@ def train_ppo(
     def save(runner, it):
         if checkpoint_path is not None:
             host = jax.device_get(runner)
-            checkpoint.save(checkpoint_path, host, {"iteration": it, "history": history},
-                            config=_Record(json.dumps(record, default=str)))
+            checkpoint.save(checkpoint_path, host, {"iteration": it, "history": history}, config=record)
 
     runner = _shard_envs(runner, config.num_envs)
     t0 = time.perf_counter()
