@@ -25,6 +25,7 @@ import numpy as np
 
 from arli import checkpoint, presets
 from arli.experiments import compare
+from arli.methods import get_method
 
 METHODS = ("dsrl", "dsrl_rtc", "arli", "arli_rtc", "residual")
 
@@ -32,8 +33,8 @@ METHODS = ("dsrl", "dsrl_rtc", "arli", "arli_rtc", "residual")
 def _base(methods: dict) -> dict:
     """The task's base success: naive asynchronous execution (what dsrl, arli and residual start
     from) and with RTC (what the *_rtc methods start from)."""
-    plain = [r["base_success"] for m, r in methods.items() if not m.endswith("_rtc")]
-    rtc = [r["base_success"] for m, r in methods.items() if m.endswith("_rtc")]
+    plain = [r["base_success"] for m, r in methods.items() if not get_method(m).rtc]
+    rtc = [r["base_success"] for m, r in methods.items() if get_method(m).rtc]
     return {"base_success": float(np.mean(plain)) if plain else None,
             "base_success_rtc": float(np.mean(rtc)) if rtc else None}
 

@@ -79,23 +79,22 @@ def update_flops(cfg, obs_dim, w_dim) -> float:
 def loop_throughput(cfg, methods, iters: int) -> dict:
     """The training block of `methods` (equal shapes, one program) x the preset's seeds."""
     cfgs = [dataclasses.replace(cfg, method=m) for m in methods]
-    env, spec, policy, scales = train.setup_batch(cfgs)
+    env, spec, policy, seeds, rtc = train.setup_batch(cfgs)
     num_updates = cfg.sac.utd * cfg.num_envs
     _, train_j, _ = train._block_fns(env, spec, num_updates, 1)
-    rtc = jnp.repeat(jnp.asarray(scales), len(cfg.seeds))
-    ts = jax.vmap(lambda s: train.init_state(cfg, env, spec, s))(jnp.asarray(cfg.seeds * len(methods)))
+    ts = jax.vmap(lambda s: train.init_state(cfg, env, spec, s))(seeds)
     ts = jax.vmap(lambda t, r: train.collect(env, spec, policy, "warmup", t, r)[0])(ts, rtc)  # a non-empty buffer
     t = time.perf_counter()
     ts, _ = train_j(policy, ts, rtc, iters)
     jax.block_until_ready(ts)
     compile_s = time.perf_counter() - t
     dt, _ = timed(lambda p, s: train_j(p, s, rtc, iters), policy, ts, repeats=2)
-    seeds = len(cfg.seeds) * len(methods)
-    steps = iters * cfg.num_envs * spec.timing.cycle_length * seeds
+    runs = len(seeds)
+    steps = iters * cfg.num_envs * spec.timing.cycle_length * runs
     return {
-        "methods": list(methods), "runs": seeds, "num_envs": cfg.num_envs, "utd": cfg.sac.utd, "num_critics": cfg.sac.num_critics,
+        "methods": list(methods), "runs": runs, "num_envs": cfg.num_envs, "utd": cfg.sac.utd, "num_critics": cfg.sac.num_critics,
         "rl_obs": cfg.rl_obs, "iterations_timed": iters, "first_call_s": compile_s,
-        "env_steps_per_s": steps / dt, "updates_per_s": iters * num_updates * seeds / dt,
+        "env_steps_per_s": steps / dt, "updates_per_s": iters * num_updates * runs / dt,
         "obs_dim": spec.rl_state_dim(env.obs_dim, env.action_dim), "w_dim": spec.w_dim(env.action_dim),
     }
 

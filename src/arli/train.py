@@ -79,9 +79,7 @@ def rl_features(cfg: presets.FinetuneConfig, policy_meta: dict | None) -> tuple[
 
 def setup(cfg: presets.FinetuneConfig) -> tuple[Env, sim.RolloutSpec, flow.FlowPolicy]:
     """Environment, rollout spec and frozen base policy of a config."""
-    env = registry.make_env(cfg.env)
-    policy, meta = load_base_policy(cfg, env)
-    return env, rollout_spec(cfg, meta), policy
+    return setup_batch([cfg])[:3]
 
 
 def base_policy_digest(cfg: presets.FinetuneConfig) -> str:
@@ -173,9 +171,10 @@ def batch_groups(cfg: presets.FinetuneConfig, methods) -> list[list[str]]:
     return list(groups.values())
 
 
-def setup_batch(cfgs) -> tuple[Env, sim.RolloutSpec, flow.FlowPolicy, np.ndarray]:
-    """Environment, shared rollout spec, base policy and per-config RTC scale (1 or 0) of configs
-    that run as one program; a ConfigError says what differs when they cannot."""
+def setup_batch(cfgs) -> tuple[Env, sim.RolloutSpec, flow.FlowPolicy, jax.Array, jax.Array]:
+    """Environment, shared rollout spec and base policy of configs that run as one program, and
+    per run (each config's seeds, config after config) its seed and RTC scale (1 or 0); a
+    ConfigError says what differs when they cannot."""
     cfgs = list(cfgs)
     rest = {json.dumps(dataclasses.asdict(dataclasses.replace(c, method="*")), sort_keys=True, default=str) for c in cfgs}
     if len(rest) > 1:
@@ -191,7 +190,9 @@ def setup_batch(cfgs) -> tuple[Env, sim.RolloutSpec, flow.FlowPolicy, np.ndarray
         )
     rtc_cfg = next((s.rtc for s in specs if s.rtc is not None), None)
     spec = dataclasses.replace(plain.pop(), rtc=rtc_cfg)
-    return env, spec, policy, np.asarray([float(s.rtc is not None) for s in specs], np.float32)
+    seeds = jnp.asarray([seed for c in cfgs for seed in c.seeds], jnp.int32)
+    rtc_scale = jnp.asarray([float(s.rtc is not None) for s, c in zip(specs, cfgs) for _ in c.seeds], jnp.float32)
+    return env, spec, policy, seeds, rtc_scale
 
 
 def load_base_policy(cfg: presets.FinetuneConfig, env: Env) -> tuple[flow.FlowPolicy, dict]:
@@ -274,13 +275,11 @@ def finetune_batch(cfgs, run_dirs, resume: bool = False, progress: bool = True) 
     as if it had run alone. Returns the methods' summaries in order."""
     cfgs = list(cfgs)
     cfg = cfgs[0]
-    env, spec, policy, scales = setup_batch(cfgs)
+    env, spec, policy, seeds, rtc_scale = setup_batch(cfgs)
     S = len(cfg.seeds)
     runs = [_Run(c, Path(d), slice(i * S, (i + 1) * S)) for i, (c, d) in enumerate(zip(cfgs, run_dirs))]
     num_updates = sac_config(cfg).utd * cfg.num_envs * spec.transitions_per_cycle
     warm_j, train_j, eval_j = _block_fns(env, spec, num_updates, cfg.eval_episodes)
-    seeds = jnp.asarray(cfg.seeds * len(runs), jnp.int32)
-    rtc_scale = jnp.asarray(np.repeat(scales, S))
     eval_key = lambda i: jax.vmap(lambda s: jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(s), 99), i))(seeds)
     digest = base_policy_digest(cfg)
     template = jax.vmap(lambda s: init_state(cfg, env, spec, s))(seeds)
@@ -400,13 +399,11 @@ def evaluate_run(run_dir: str | Path, episodes: int) -> dict:
     if not cfg_path.exists():
         raise FileNotFoundError(f"{run_dir} has no config.json; is it a finetuning run directory?")
     cfg = presets.config_from_dict(json.loads(cfg_path.read_text())["config"])
-    env, spec, policy, scales = setup_batch([cfg])
-    seeds = jnp.asarray(cfg.seeds, jnp.int32)
+    env, spec, policy, seeds, rtc_scale = setup_batch([cfg])
     template = jax.vmap(lambda s: init_state(cfg, env, spec, s))(seeds)
     ts, meta = checkpoint.load(run_dir / "checkpoint.msgpack", template, config=cfg)
     _, _, eval_j = _block_fns(env, spec, 1, episodes)
     keys = jax.vmap(lambda s: jax.random.fold_in(jax.random.PRNGKey(s), 12345))(seeds)
-    rtc_scale = jnp.asarray(np.repeat(scales, len(cfg.seeds)))
     trained = np.asarray(eval_j(policy, ts.agent, keys, rtc_scale, "mean"))
     base = np.asarray(eval_j(policy, ts.agent, keys, rtc_scale, "base"))
     return {
