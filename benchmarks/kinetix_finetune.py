@@ -84,7 +84,9 @@ def main() -> None:
         summary["tasks"][task] = {
             "env_steps": tcfg.env_steps, "command": summary["command"], "machine": summary["machine"],
             "methods": {m: {k: r[k] for k in ("base_success", "final_success_mean", "final_success_stderr",
-                                               "final_success_per_seed", "train_success_per_seed", "curve", "train_curve")}
+                                               "final_success_per_seed", "train_success_per_seed", "curve", "train_curve",
+                                               "final_success_sampled_mean", "final_success_sampled_stderr",
+                                               "final_success_sampled_per_seed", "curve_sampled") if k in r}
                         for m, r in s["methods"].items()},
         }
         summary["tasks"][task].update(_base(summary["tasks"][task]["methods"]))

@@ -189,3 +189,19 @@ def test_windowed_training_success_adds_up_to_the_cumulative_rate(tmp_path):
         episodes = r["train/episodes"][0]
         assert successes == pytest.approx(r["train/successes"][0])
         assert r["train/cumulative_episode_success"][0] == pytest.approx(successes / max(episodes, 1))
+
+
+def test_sampled_noise_evaluation_is_added_beside_the_mean_one(tmp_path):
+    cfg = dataclasses.replace(CFG, env_steps=400, eval_every=160, seeds=(0, 1))
+    plain = train.finetune(cfg, tmp_path / "plain", progress=False)
+    both = train.finetune(dataclasses.replace(cfg, eval_sampled=True), tmp_path / "both", progress=False)
+    assert "curve_sampled" not in plain
+    assert both["curve"] == plain["curve"] and both["train_curve"] == plain["train_curve"]  # nothing else changes
+    assert len(both["curve_sampled"]) == len(both["curve"])
+    assert both["curve_sampled"][0] == both["curve"][0]  # the first point is the base policy
+    # the last sampled evaluation is pi_rl sampling its noise, evaluated again from the checkpoint
+    recs = checkpoint.read_jsonl(tmp_path / "both" / "metrics.jsonl")
+    again = train.evaluate_run(tmp_path / "both", cfg.eval_episodes)
+    assert set(again) >= {"eval/success", "eval/success_sampled", "eval/base_success"}
+    assert recs[-1]["eval/success_sampled"] == both["final_success_sampled"]
+    assert all(0.0 <= x <= 1.0 for x in both["final_success_sampled"])

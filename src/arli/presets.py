@@ -52,6 +52,10 @@ class FinetuneConfig:
     """Environment steps between evaluations."""
     eval_episodes: int = 50
     """Rollouts per evaluation (pi_rl's mean noise; the base policy with N(0, I) noise)."""
+    eval_sampled: bool = False
+    """Also evaluate pi_rl sampling its noise (`eval/success_sampled`). On a deterministic level the
+    mean-noise evaluation is one trajectory per seed (success 0 or 1); the sampled one is not.
+    Doubles the evaluation cost."""
     buffer_capacity: int = 1_000_000
     """Replay capacity in latent transitions."""
     seeds: tuple[int, ...] = (0,)
@@ -87,7 +91,7 @@ PRESETS: dict[str, FinetuneConfig] = {
         rtc=RTCConfig("exp", 5.0), sac=dataclasses.replace(dsrl.PAPER_KINETIX_SAC, num_critics=2, utd=2),
         residual_sac=dataclasses.replace(residual.PAPER_KINETIX_RESIDUAL_SAC, num_critics=2, utd=1),
         rl_obs="varying", gamma=0.999, num_envs=8, env_steps=200_000, warmup_transitions=512,
-        eval_every=10_000, eval_episodes=50, buffer_capacity=100_000, seeds=(0, 1, 2),
+        eval_every=10_000, eval_episodes=50, eval_sampled=True, buffer_capacity=100_000, seeds=(0, 1, 2),
     ),
     # The toy task on 2 CPU cores: 2 critics, 2x128 nets, UTD 2, 8 envs per seed.
     "cpu_toy": FinetuneConfig(

@@ -296,7 +296,8 @@ def finetune_batch(cfgs, run_dirs, resume: bool = False, progress: bool = True) 
         base = np.asarray(eval_j(policy, ts.agent, eval_key(0), rtc_scale, "base"))
         for r in runs:
             b = base[r.rows].tolist()
-            r.history = [_record(0, r.take(ts), {"eval/success": b, "eval/base_success": b})]
+            first = {"eval/success": b, "eval/base_success": b} | ({"eval/success_sampled": b} if cfg.eval_sampled else {})
+            r.history = [_record(0, r.take(ts), first)]
     for r in runs:
         checkpoint.write_jsonl(r.metrics, r.history)
 
@@ -316,9 +317,13 @@ def finetune_batch(cfgs, run_dirs, resume: bool = False, progress: bool = True) 
                 ts, metrics = train_j(policy, ts, rtc_scale, n)
                 done_iters += n
                 succ = np.asarray(eval_j(policy, ts.agent, eval_key(done_iters), rtc_scale, "mean"))
+                if cfg.eval_sampled:
+                    sampled = np.asarray(eval_j(policy, ts.agent, eval_key(done_iters), rtc_scale, "policy"))
                 for r in runs:
                     m = {k: np.asarray(v)[r.rows, -1].tolist() for k, v in metrics.items()}
                     m["eval/success"] = succ[r.rows].tolist()
+                    if cfg.eval_sampled:
+                        m["eval/success_sampled"] = sampled[r.rows].tolist()
                     rec = _record(done_iters, r.take(ts), m, r.history[-1] if r.history else None)
                     r.history.append(rec)
                     checkpoint.append_jsonl(r.metrics, rec)
@@ -340,6 +345,7 @@ def finetune_batch(cfgs, run_dirs, resume: bool = False, progress: bool = True) 
 def _summary(run: _Run, batch: list[str], digest: str, wall_s: float) -> dict:
     """A run's final summary: last evaluation, base success, curves (summary.json)."""
     h = run.history
+    sampled = [x for x in h if "eval/success_sampled" in x]  # rows of a run that evaluated sampled noise
     return {
         "method": run.cfg.method,
         "seeds": list(run.cfg.seeds),
@@ -350,6 +356,9 @@ def _summary(run: _Run, batch: list[str], digest: str, wall_s: float) -> dict:
         "train_success": h[-1]["train/cumulative_episode_success"],
         "curve": [[x["env_steps_mean"], float(np.mean(x["eval/success"])), _stderr(x["eval/success"])] for x in h],
         "train_curve": _train_curve(h),
+        **({"final_success_sampled": h[-1]["eval/success_sampled"],
+            "curve_sampled": [[x["env_steps_mean"], float(np.mean(x["eval/success_sampled"])), _stderr(x["eval/success_sampled"])]
+                              for x in sampled]} if "eval/success_sampled" in h[-1] else {}),
         "batched_with": [m for m in batch if m != run.cfg.method],
         "wall_s": wall_s,
     }
@@ -393,7 +402,7 @@ def _record(iteration: int, ts: TrainState, metrics: dict[str, Any], prev: dict 
 
 
 def evaluate_run(run_dir: str | Path, episodes: int) -> dict:
-    """Evaluate a saved run's pi_rl (mean noise) and its base policy on `episodes` fresh episodes per seed."""
+    """Evaluate a saved run's pi_rl (mean and sampled noise) and its base policy on `episodes` fresh episodes per seed."""
     run_dir = Path(run_dir)
     cfg_path = run_dir / "config.json"
     if not cfg_path.exists():
@@ -405,9 +414,10 @@ def evaluate_run(run_dir: str | Path, episodes: int) -> dict:
     _, _, eval_j = _block_fns(env, spec, 1, episodes)
     keys = jax.vmap(lambda s: jax.random.fold_in(jax.random.PRNGKey(s), 12345))(seeds)
     trained = np.asarray(eval_j(policy, ts.agent, keys, rtc_scale, "mean"))
+    sampled = np.asarray(eval_j(policy, ts.agent, keys, rtc_scale, "policy"))
     base = np.asarray(eval_j(policy, ts.agent, keys, rtc_scale, "base"))
     return {
         "run_dir": str(run_dir), "method": cfg.method, "iteration": meta["iteration"], "episodes": episodes,
         "env_steps": np.asarray(ts.env_steps).tolist(), "eval/success": trained.tolist(),
-        "eval/base_success": base.tolist(),
+        "eval/success_sampled": sampled.tolist(), "eval/base_success": base.tolist(),
     }

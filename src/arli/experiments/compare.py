@@ -122,6 +122,11 @@ def summarise(benchmark: str, cfg: presets.FinetuneConfig, results: dict, base_b
             "curve": r["curve"],
             "train_curve": r.get("train_curve", []),
         }
+        if "final_success_sampled" in r:
+            methods[m] |= {"final_success_sampled_mean": float(np.mean(r["final_success_sampled"])),
+                           "final_success_sampled_stderr": stderr(r["final_success_sampled"]),
+                           "final_success_sampled_per_seed": [float(x) for x in r["final_success_sampled"]],
+                           "curve_sampled": r["curve_sampled"]}
     return {
         "benchmark": benchmark,
         "command": " ".join(["arli" if i == 0 else a for i, a in enumerate(sys.argv)]),
@@ -138,9 +143,14 @@ def summarise(benchmark: str, cfg: presets.FinetuneConfig, results: dict, base_b
 
 def table(summary: dict) -> str:
     """A plain-text comparison table."""
-    lines = [f"{'method':<14}{'base':>8}{'final success':>20}", "-" * 42]
+    sampled = all("final_success_sampled_mean" in r for r in summary["methods"].values())
+    lines = [f"{'method':<14}{'base':>8}{'final success':>20}" + (f"{'sampled noise':>20}" if sampled else ""),
+             "-" * (62 if sampled else 42)]
     for m, r in summary["methods"].items():
-        lines.append(f"{m:<14}{r['base_success']:>8.3f}{r['final_success_mean']:>12.3f} ± {r['final_success_stderr']:.3f}")
+        row = f"{m:<14}{r['base_success']:>8.3f}{r['final_success_mean']:>12.3f} ± {r['final_success_stderr']:.3f}"
+        if sampled:
+            row += f"{r['final_success_sampled_mean']:>12.3f} ± {r['final_success_sampled_stderr']:.3f}"
+        lines.append(row)
     return "\n".join(lines)
 
 
@@ -166,8 +176,13 @@ def plot(summary: dict, path: Path, title: str) -> None:
             continue
         for m, r in methods.items():
             c = np.asarray(r["curve" if panel == "eval" else "train_curve"], float).reshape(-1, 3)
-            ax.plot(c[:, 0], c[:, 1], label=m, lw=2 if m.startswith("arli") else 1.3)
-        label = "evaluation success (mean noise)" if panel == "eval" else "training-episode success"
+            (line,) = ax.plot(c[:, 0], c[:, 1], label=m, lw=2 if m.startswith("arli") else 1.3)
+            if panel == "eval" and r.get("curve_sampled"):
+                c = np.asarray(r["curve_sampled"], float).reshape(-1, 3)
+                ax.plot(c[:, 0], c[:, 1], ls="--", color=line.get_color(), lw=line.get_linewidth())
+        sampled = any(r.get("curve_sampled") for r in methods.values())
+        label = ("evaluation success (mean noise" + ("; dashed: sampled)" if sampled else ")")
+                 if panel == "eval" else "training-episode success")
         plots.style(ax, "environment steps", label, f"{title}: {head}" if panel == "eval" else "while training (sampled noise)")
     plots.save(fig, path)
 

@@ -15,6 +15,7 @@ policy leaves room for RL.
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 import time
 from pathlib import Path
@@ -24,9 +25,10 @@ import numpy as np
 from arli import checkpoint
 from arli.envs.delayed import DelayedObs
 from arli.envs.kinetix import KinetixConfig, make_kinetix
+from arli.envs.start_states import StartStates
 from arli.policies import flow
 from arli.pretrain import demos as demos_mod
-from arli.pretrain import ppo
+from arli.pretrain import ppo, search
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,6 +53,15 @@ class PretrainConfig:
     expert_dense_scale: float | None = None
     """Scale of the expert's dense distance reward (None: the level's 0.1). Where PPO learns to stand
     still to avoid the hazard (l/mjc_walker) a larger scale (1.0) makes progress pay."""
+    expert_start_solutions: int = 0
+    """n > 0: before PPO, find n open-loop action sequences that solve the level by random shooting
+    (`arli.pretrain.search`) and reset PPO's episodes, with probability `expert_start_prob`, to the
+    states along them (`arli.envs.start_states`). For levels where PPO from the start settles on a
+    safe local optimum (l/car_launch stands still at the gap's edge). 0: plain resets."""
+    expert_start_prob: float = 0.5
+    """Probability that a PPO episode starts from a state on a shooting solution."""
+    shooting_batches: int = 64
+    """At most this many batches of 1024 sequences are shot for `expert_start_solutions`."""
     bc_epochs: int = 5
     """BC epochs (deliberately early, as ARLI's base policy)."""
     bc_hidden: int = 256
@@ -69,6 +80,7 @@ def _level_dir(cfg: PretrainConfig) -> Path:
     name = cfg.level.replace("/", "_").replace(".json", "")
     name += f"_k{cfg.expert_obs_delay}" if cfg.expert_obs_delay else ""
     name += f"_dense{cfg.expert_dense_scale:g}" if cfg.expert_dense_scale is not None else ""
+    name += f"_start{cfg.expert_start_solutions}" if cfg.expert_start_solutions else ""
     return Path(cfg.work_dir) / name
 
 
@@ -76,6 +88,26 @@ def _expert_env(cfg: PretrainConfig, **kinetix):
     """The level as the expert sees it (observation-delayed when `expert_obs_delay` > 0)."""
     env = make_kinetix(KinetixConfig(level=cfg.level, **kinetix))
     return DelayedObs(env, cfg.expert_obs_delay) if cfg.expert_obs_delay else env
+
+
+def _with_start_states(cfg: PretrainConfig, env, path: Path) -> StartStates:
+    """`env` with PPO resets along shooting solutions (found now, or read from `path`)."""
+    if path.exists():
+        with np.load(path, allow_pickle=False) as f:
+            actions, lengths = f["actions"], f["lengths"]
+    else:
+        print(f"[0/3] random shooting for {cfg.expert_start_solutions} open-loop solutions of {cfg.level}")
+        actions, lengths, stats = search.shoot(make_kinetix(KinetixConfig(level=cfg.level)), cfg.seed,
+                                               cfg.expert_start_solutions, max_batches=cfg.shooting_batches)
+        if len(lengths) == 0:
+            raise RuntimeError(f"random shooting found no solution of {cfg.level} in {stats['tried']} sequences; "
+                               "raise --shooting-batches or set --expert-start-solutions 0")
+        buf = io.BytesIO()
+        np.savez(buf, actions=actions, lengths=lengths, meta=np.array(json.dumps(stats)))
+        checkpoint.atomic_write_bytes(path, buf.getvalue())
+        print(json.dumps(stats))
+    states, obs = search.trajectory_states(env, actions, lengths)
+    return StartStates(env, states, obs, cfg.expert_start_prob)
 
 
 def pretrain(cfg: PretrainConfig) -> Path:
@@ -87,13 +119,16 @@ def pretrain(cfg: PretrainConfig) -> Path:
     t0 = time.time()
     if not expert_path.exists():
         env = _expert_env(cfg, dense_reward=True, dense_scale=cfg.expert_dense_scale)
+        if cfg.expert_start_solutions:
+            env = _with_start_states(cfg, env, out / "shooting.npz")
         print(f"[1/3] PPO expert on {cfg.level} (observation delay {cfg.expert_obs_delay}): {cfg.ppo.total_timesteps} steps")
         ckpt = out / "expert.ckpt.msgpack"  # an interrupted expert continues from here
         model, history = ppo.train_ppo(env, cfg.ppo, cfg.seed, log_fn=ppo.jsonl_logger(str(expert_path) + ".jsonl"),
                                        checkpoint_path=ckpt)
         result = ppo.evaluate(_expert_env(cfg), model, 256, seed=cfg.seed + 1)
         meta = {"env": {"level": cfg.level, "max_steps": 256, "obs_delay": cfg.expert_obs_delay,
-                        "dense_scale": cfg.expert_dense_scale}, "seed": cfg.seed,
+                        "dense_scale": cfg.expert_dense_scale, "start_solutions": cfg.expert_start_solutions,
+                        "start_prob": cfg.expert_start_prob}, "seed": cfg.seed,
                 "env_steps": history["env_steps"][-1], **result}
         ppo.save_expert(expert_path, model, cfg.ppo, meta)
         ckpt.unlink(missing_ok=True)
