@@ -257,3 +257,19 @@ def test_collect_demos_kinetix_shapes():
     data, stats = demos.collect_demos(env, expert, cfg)
     assert data["obs"].shape == (stats["dataset_size"], 679) and data["actions"].shape[1:] == (4, 6)
     assert stats["episodes"] == 8 and stats["dataset_size"] == 4 * 16
+
+
+def test_finetuning_env_takes_the_action_noise():
+    from arli.config import ConfigError
+    from arli.envs import registry
+
+    env = registry.make_env("kinetix/l/mjc_swimmer", 0.1)
+    assert env.config.action_noise == 0.1 and registry.make_env("kinetix/l/mjc_swimmer").config.action_noise == 0.0
+    with pytest.raises(ConfigError, match="Kinetix levels"):
+        registry.make_env("toy", 0.1)
+    s, _ = env.reset(jax.random.PRNGKey(0))
+    a = jnp.zeros(env.action_dim)
+    o1 = env.step(s, a, jax.random.PRNGKey(1))[1]
+    o2 = env.step(s, a, jax.random.PRNGKey(2))[1]
+    o0 = registry.make_env("kinetix/l/mjc_swimmer").step(s, a, jax.random.PRNGKey(1))[1]
+    assert not np.array_equal(np.asarray(o1), np.asarray(o2)) and not np.array_equal(np.asarray(o1), np.asarray(o0))

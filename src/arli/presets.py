@@ -19,6 +19,10 @@ class FinetuneConfig:
 
     env: str = "toy"
     """Task: `toy` or `kinetix/<level>`."""
+    env_action_noise: float = 0.0
+    """Std of Gaussian noise a Kinetix level adds to every executed action, in training and in
+    evaluation (RTC's Kinetix benchmark: 0.1). 0: the level's deterministic physics, so that one
+    start state and pi_rl's mean noise make an evaluation one trajectory per seed."""
     method: str = "arli"
     """sync | dsrl | dsrl_rtc | arli_actions | arli_state | arli | arli_rtc."""
     base_policy: str | None = None

@@ -179,7 +179,7 @@ def setup_batch(cfgs) -> tuple[Env, sim.RolloutSpec, flow.FlowPolicy, jax.Array,
     rest = {json.dumps(dataclasses.asdict(dataclasses.replace(c, method="*")), sort_keys=True, default=str) for c in cfgs}
     if len(rest) > 1:
         raise ConfigError("configs batched into one program must differ only in `method`; run them separately")
-    env = registry.make_env(cfgs[0].env)
+    env = registry.make_env(cfgs[0].env, cfgs[0].env_action_noise)
     policy, meta = load_base_policy(cfgs[0], env)
     specs = [rollout_spec(c, meta) for c in cfgs]
     plain = {dataclasses.replace(s, rtc=None) for s in specs}

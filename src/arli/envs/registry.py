@@ -9,8 +9,11 @@ from arli.config import ConfigError
 from arli.envs.base import Env
 
 
-def make_env(name: str) -> Env:
-    """`toy` or `kinetix/<level name or level JSON path>`."""
+def make_env(name: str, action_noise: float = 0.0) -> Env:
+    """`toy` or `kinetix/<level name or level JSON path>`; `action_noise` is the std of Gaussian
+    noise a Kinetix level adds to every action (the RTC benchmark's 0.1)."""
+    if action_noise and not name.startswith("kinetix/"):
+        raise ConfigError(f"env_action_noise applies to Kinetix levels, not to {name!r}; leave it at 0")
     if name == "toy":
         from arli.envs.toy import ToyEnv
 
@@ -18,7 +21,7 @@ def make_env(name: str) -> Env:
     if name.startswith("kinetix/"):
         from arli.envs.kinetix import KinetixConfig, make_kinetix
 
-        return make_kinetix(KinetixConfig(level=name.removeprefix("kinetix/")))
+        return make_kinetix(KinetixConfig(level=name.removeprefix("kinetix/"), action_noise=action_noise))
     raise ConfigError(f"unknown env {name!r}; use 'toy' or 'kinetix/<level>' (e.g. kinetix/l/mjc_swimmer)")
 
 

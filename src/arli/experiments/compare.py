@@ -31,7 +31,7 @@ def stderr(x) -> float:
 
 def base_success_by_delay(cfg: presets.FinetuneConfig, delays, num_episodes: int, seed: int = 0) -> dict:
     """The base policy's success at each d (asynchronous naive, RTC, and synchronous execution)."""
-    env = registry.make_env(cfg.env)
+    env = registry.make_env(cfg.env, cfg.env_action_noise)
     policy, _ = train.load_base_policy(cfg, env)
     out: dict[str, dict[str, float]] = {}
     for d in delays:

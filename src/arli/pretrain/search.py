@@ -52,7 +52,7 @@ def shoot(env, seed: int, num_solutions: int, batch: int = 1024, segments: int =
     sharding = jax.sharding.NamedSharding(jax.sharding.Mesh(np.array(devices), ("b",)), jax.sharding.PartitionSpec("b"))
     run = jax.jit(jax.vmap(lambda a: _outcomes(env, a)))
     key = jax.random.PRNGKey(seed)
-    found, lengths, tried, hazards, t0 = [], [], 0, 0, time.time()
+    found, lengths, tried, t0 = [], [], 0, time.time()
     for b in range(max_batches):
         actions = _sample(jax.random.fold_in(key, b), batch, env.max_steps, segments, env.action_dim)
         solved, end = jax.device_get(run(jax.device_put(actions, sharding)))
@@ -63,9 +63,9 @@ def shoot(env, seed: int, num_solutions: int, batch: int = 1024, segments: int =
         log(f"  shooting batch {b + 1}: {len(idx)} solved ({len(found)}/{num_solutions} so far, {time.time() - t0:.0f} s)")
         if len(found) >= num_solutions:
             break
+    stats = {"tried": tried, "solved": len(found), "solve_fraction": len(found) / tried,
+             "solutions": min(len(found), num_solutions), "segments": segments, "wall_s": time.time() - t0, "seed": seed}
     found, lengths = found[:num_solutions], lengths[:num_solutions]
-    stats = {"tried": tried, "solutions": len(found), "solve_fraction": len(found) / tried, "segments": segments,
-             "wall_s": time.time() - t0, "seed": seed}
     if not found:
         return np.zeros((0, env.max_steps, env.action_dim), np.float32), np.zeros((0,), np.int64), stats
     return np.stack(found).astype(np.float32), np.asarray(lengths), stats
