@@ -47,6 +47,8 @@ def main() -> None:
     p.add_argument("--env-steps", type=int, default=None)
     p.add_argument("--eval-every", type=int, default=None)
     p.add_argument("--seeds", type=int, nargs="+", default=None)
+    p.add_argument("--env-action-noise", type=float, default=None,
+                   help="Gaussian action noise in the env, training and evaluation (RTC's benchmark: 0.1)")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--ray-address", default=None)
     p.add_argument("--no-batch-methods", dest="batch_methods", action="store_false",
@@ -60,14 +62,18 @@ def main() -> None:
         cfg = dataclasses.replace(cfg, eval_every=args.eval_every)
     if args.seeds:
         cfg = dataclasses.replace(cfg, seeds=tuple(args.seeds))
+    if args.env_action_noise is not None:
+        cfg = dataclasses.replace(cfg, env_action_noise=args.env_action_noise)
     t0 = time.time()
     summary = {"benchmark": "kinetix", "preset": args.preset, "command": "python " + " ".join(sys.argv),
                "machine": compare.machine(), "seeds": list(cfg.seeds), "env_steps": cfg.env_steps,
                "d": cfg.timing.d, "d_rl": cfg.timing.d_rl, "tasks": {}}
     out = Path(args.out)
     previous = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else {}
-    if previous.get("preset") == args.preset and previous.get("seeds") == summary["seeds"]:
-        # keep the other tasks of an earlier call (same preset and seeds); each task records its own budget
+    summary["env_action_noise"] = cfg.env_action_noise
+    if (previous.get("preset"), previous.get("seeds"), previous.get("env_action_noise", 0.0)) == (
+            args.preset, summary["seeds"], cfg.env_action_noise):
+        # keep the other tasks of an earlier call (same preset, seeds and env noise); each task records its own budget
         for task, rec in previous.get("tasks", {}).items():
             rec.setdefault("env_steps", previous.get("env_steps"))
             rec.setdefault("command", previous.get("command"))
@@ -77,7 +83,8 @@ def main() -> None:
             summary["tasks"][task] = rec
     for task in args.tasks:
         tcfg = dataclasses.replace(cfg, env=f"kinetix/{task}")
-        runs = Path("runs/bench_kinetix") / args.preset / task.replace("/", "_")
+        noise = f"_noise{cfg.env_action_noise:g}" if cfg.env_action_noise else ""
+        runs = Path("runs/bench_kinetix") / (args.preset + noise) / task.replace("/", "_")
         results = compare.run_methods(tcfg, args.methods, runs, workers=args.workers, ray_address=args.ray_address,
                                   batch_methods=args.batch_methods)
         s = compare.summarise("kinetix", tcfg, results, None)
