@@ -60,9 +60,6 @@ class PretrainConfig:
     safe local optimum (l/car_launch stands still at the gap's edge). 0: plain resets."""
     expert_start_prob: float = 0.5
     """Probability that a PPO episode starts from a state on a shooting solution."""
-    expert_kickstart_steps: int = 0
-    """n > 0 (with `expert_start_solutions`): before PPO, fit the expert's actor mean to the
-    solutions' actions at their states for n Adam steps (`ppo.fit_actor`)."""
     shooting_batches: int = 64
     """At most this many batches of 1024 sequences are shot for `expert_start_solutions`."""
     bc_epochs: int = 5
@@ -84,7 +81,6 @@ def _level_dir(cfg: PretrainConfig) -> Path:
     name += f"_k{cfg.expert_obs_delay}" if cfg.expert_obs_delay else ""
     name += f"_dense{cfg.expert_dense_scale:g}" if cfg.expert_dense_scale is not None else ""
     name += f"_start{cfg.expert_start_solutions}" if cfg.expert_start_solutions else ""
-    name += f"_kick{cfg.expert_kickstart_steps}" if cfg.expert_start_solutions and cfg.expert_kickstart_steps else ""
     return Path(cfg.work_dir) / name
 
 
@@ -94,9 +90,8 @@ def _expert_env(cfg: PretrainConfig, **kinetix):
     return DelayedObs(env, cfg.expert_obs_delay) if cfg.expert_obs_delay else env
 
 
-def _with_start_states(cfg: PretrainConfig, env, path: Path):
-    """`env` with PPO resets along shooting solutions (found now, or read from `path`), and the
-    solutions' (observations, actions) as `env` sees them."""
+def _with_start_states(cfg: PretrainConfig, env, path: Path) -> StartStates:
+    """`env` with PPO resets along shooting solutions (found now, or read from `path`)."""
     if path.exists():
         with np.load(path, allow_pickle=False) as f:
             actions, lengths = f["actions"], f["lengths"]
@@ -112,8 +107,7 @@ def _with_start_states(cfg: PretrainConfig, env, path: Path):
         checkpoint.atomic_write_bytes(path, buf.getvalue())
         print(json.dumps(stats))
     states, obs = search.trajectory_states(env, actions, lengths)
-    taken = np.concatenate([a[:n] for a, n in zip(actions, lengths)])
-    return StartStates(env, states, obs, cfg.expert_start_prob), (np.asarray(obs), taken)
+    return StartStates(env, states, obs, cfg.expert_start_prob)
 
 
 def pretrain(cfg: PretrainConfig) -> Path:
@@ -125,20 +119,16 @@ def pretrain(cfg: PretrainConfig) -> Path:
     t0 = time.time()
     if not expert_path.exists():
         env = _expert_env(cfg, dense_reward=True, dense_scale=cfg.expert_dense_scale)
-        kickstart = None
         if cfg.expert_start_solutions:
-            env, solutions = _with_start_states(cfg, env, out / "shooting.npz")
-            kickstart = solutions if cfg.expert_kickstart_steps else None
+            env = _with_start_states(cfg, env, out / "shooting.npz")
         print(f"[1/3] PPO expert on {cfg.level} (observation delay {cfg.expert_obs_delay}): {cfg.ppo.total_timesteps} steps")
         ckpt = out / "expert.ckpt.msgpack"  # an interrupted expert continues from here
         model, history = ppo.train_ppo(env, cfg.ppo, cfg.seed, log_fn=ppo.jsonl_logger(str(expert_path) + ".jsonl"),
-                                       checkpoint_path=ckpt, kickstart=kickstart,
-                                       kickstart_steps=cfg.expert_kickstart_steps)
+                                       checkpoint_path=ckpt)
         result = ppo.evaluate(_expert_env(cfg), model, 256, seed=cfg.seed + 1)
         meta = {"env": {"level": cfg.level, "max_steps": 256, "obs_delay": cfg.expert_obs_delay,
                         "dense_scale": cfg.expert_dense_scale, "start_solutions": cfg.expert_start_solutions,
-                        "start_prob": cfg.expert_start_prob,
-                        "kickstart_steps": cfg.expert_kickstart_steps}, "seed": cfg.seed,
+                        "start_prob": cfg.expert_start_prob}, "seed": cfg.seed,
                 "env_steps": history["env_steps"][-1], **result}
         ppo.save_expert(expert_path, model, cfg.ppo, meta)
         ckpt.unlink(missing_ok=True)

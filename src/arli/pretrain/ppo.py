@@ -278,7 +278,6 @@ def _shard_envs(runner: Runner, num_envs: int) -> Runner:
 def train_ppo(
     env, config: PPOConfig = PPOConfig(), seed: int = 0, log_fn: Callable[[dict], None] | None = None,
     progress: bool = True, checkpoint_path: str | os.PathLike | None = None, checkpoint_every: int = 16,
-    kickstart: tuple[np.ndarray, np.ndarray] | None = None, kickstart_steps: int = 1000,
 ) -> tuple[ActorCritic, dict[str, list[float]]]:
     """Train a PPO expert on `env` -> (ActorCritic, history: one entry per iteration in every list).
 
@@ -292,19 +291,12 @@ def train_ppo(
     that finds the file continues from it (same config and seed required) and replays the saved
     history rows to `log_fn` first, so an interrupted expert loses at most `checkpoint_every`
     iterations and ends with the same numbers as an uninterrupted one.
-
-    `kickstart = (obs [N, O], actions [N, A])` first fits the actor's mean to those actions
-    (`fit_actor`, `kickstart_steps` Adam steps), e.g. the states and actions of open-loop
-    solutions, so that PPO starts from a policy that already reaches the goal sometimes.
     """
     from arli import checkpoint
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
     rng = jax.random.PRNGKey(seed)
     model = ActorCritic(env.obs_dim, env.action_dim, config, rngs=nnx.Rngs(jax.random.fold_in(rng, 0)))
-    if kickstart is not None:
-        model, kick_loss = fit_actor(model, *kickstart, steps=kickstart_steps)
-        print(f"kickstart: actor mean fitted to {len(kickstart[0])} actions, MSE {kick_loss[0]:.3f} -> {kick_loss[-1]:.4f}")
     graphdef, params = nnx.split(model)
     tx = make_optimizer(config)
     env_state, obs = jax.vmap(env.reset)(jax.random.split(jax.random.fold_in(rng, 1), config.num_envs))
@@ -314,8 +306,7 @@ def train_ppo(
     )
     history: dict[str, list[float]] = {}
     start = 0
-    kick = None if kickstart is None else [_digest(kickstart[0]), _digest(kickstart[1]), kickstart_steps]
-    record = _Record(json.dumps({"ppo": config, "seed": seed} | ({"kickstart": kick} if kick else {}), default=str))
+    record = _Record(json.dumps({"ppo": config, "seed": seed}, default=str))
     if checkpoint_path is not None and os.path.exists(checkpoint_path):
         runner, meta = checkpoint.load(checkpoint_path, runner, config=record)
         start, history = meta["iteration"], meta["history"]
@@ -356,33 +347,6 @@ def train_ppo(
                 save(runner, it + 1)
     params = jax.tree_util.tree_map(jnp.asarray, jax.device_get(runner.params))  # one device, uncommitted
     return nnx.merge(graphdef, params), history
-
-
-def fit_actor(model: ActorCritic, obs: np.ndarray, actions: np.ndarray, steps: int = 1000,
-              lr: float = 1e-3) -> tuple[ActorCritic, np.ndarray]:
-    """The actor's mean regressed (MSE, full batch, Adam) onto `actions` clipped to [-1, 1] at
-    `obs`; the critic and log-std are left as they are -> (model, loss per step)."""
-    obs, target = jnp.asarray(obs, jnp.float32), jnp.clip(jnp.asarray(actions, jnp.float32), -1.0, 1.0)
-    if obs.shape[0] != target.shape[0] or obs.ndim != 2 or target.ndim != 2:
-        raise ValueError(f"fit_actor: obs {obs.shape} and actions {target.shape} must be [N, O] and [N, A]")
-    graphdef, actor = nnx.split(model.actor)
-    tx = optax.adam(lr)
-
-    def step(c, _):
-        p, s = c
-        loss, g = jax.value_and_grad(lambda p: jnp.mean(jnp.square(nnx.merge(graphdef, p)(obs) - target)))(p)
-        u, s = tx.update(g, s, p)
-        return (optax.apply_updates(p, u), s), loss
-
-    (actor, _), losses = jax.jit(lambda p: jax.lax.scan(step, (p, tx.init(p)), None, steps))(actor)
-    nnx.update(model.actor, actor)
-    return model, np.asarray(losses)
-
-
-def _digest(x: np.ndarray) -> str:
-    import hashlib
-
-    return hashlib.sha256(np.ascontiguousarray(x).tobytes()).hexdigest()[:16]
 
 
 @dataclasses.dataclass(frozen=True)
