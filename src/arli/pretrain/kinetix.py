@@ -6,7 +6,9 @@ from the RTC pipeline (DESIGN.md section 3): a PPO expert (no RPO) for a few mil
 of 65M that acts on a 4-step-old observation plus the 4 actions in flight (`expert_obs_delay`; a
 plain expert on `l/mjc_swimmer` solves 1.0 undelayed but 0.26 with one step of observation delay,
 and its BC chunks fail at d >= 2), on l/mjc_walker a dense distance reward at scale 1.0 instead of the
-level's 0.1 (`expert_dense_scale`; at 0.1 PPO learns to stand still, away from the hazard), 262k
+level's 0.1 (`expert_dense_scale`; at 0.1 PPO learns to stand still, away from the hazard), on
+l/car_launch also PPO episodes reset half the time along open-loop solutions found by random
+shooting (`expert_start_solutions`; from the start alone PPO stops at the gap's edge), 262k
 demonstration transitions instead of ~1M, and BC stopped
 early (5 epochs by default; ARLI used RTC's checkpoint after 5 of 32 epochs) so that the base
 policy leaves room for RL.
@@ -162,9 +164,13 @@ def pretrain(cfg: PretrainConfig) -> Path:
     return policy_path
 
 
-def model_card(policy_path: Path, success_by_delay: dict, episodes: int) -> str:
+def model_card(policy_path: Path, success_by_delay: dict, episodes: int, cfg: PretrainConfig | None = None) -> str:
     """A short markdown model card: how the policy was trained, data size, success at d = 0..4."""
     _, meta = flow.load_policy(policy_path)
+    start = ""
+    if cfg is not None and cfg.expert_start_solutions:
+        start = (f"\n  PPO episodes started, with probability {cfg.expert_start_prob}, from a state on one of "
+                 f"{cfg.expert_start_solutions} open-loop\n  solutions found by random shooting (`arli.pretrain.search`).")
     rows = "\n".join(
         f"| {d} | {r['async']:.3f} | {r['rtc']:.3f} | {r['sync']:.3f} |" for d, r in sorted(success_by_delay.items(), key=lambda x: int(x[0]))
     )
@@ -173,7 +179,8 @@ def model_card(policy_path: Path, success_by_delay: dict, episodes: int) -> str:
 - Expert: PPO (2x256 tanh MLPs, dense distance reward on at scale {meta.get('expert_dense_scale') or "0.1 (the level's)"}),
   {meta.get('expert_env_steps')} env steps, acting on
   (s_(t-k), a_(t-k:t)) with observation delay k = {meta.get('expert_obs_delay', 0)};
-  deterministic solve rate {meta.get('expert', {}).get('eval/solve_rate')} over 256 episodes (sparse reward).
+  solve rate {meta.get('expert', {}).get('eval/solve_rate')} deterministic and {meta.get('expert', {}).get('eval/solve_rate_stochastic')} with sampled actions
+  over 256 episodes from the level's start (sparse reward).{start}
 - Demonstrations: {meta.get('demo_samples')} chunks (H = 8) from successful expert episodes with Gaussian
   action noise {meta.get('env_action_noise')} in the env; expert success while collecting {meta.get('demo_expert_success')}.
 - BC: flow matching, {meta.get('bc_epochs')} epochs, 5 Euler steps; final loss {np.round(meta.get('bc_loss', [np.nan])[-1], 4)}.
@@ -199,7 +206,7 @@ def finish(cfg: PretrainConfig, ship: bool = False, delay_episodes: int = 512) -
     env_name = f"kinetix/{cfg.level}"
     fc = FinetuneConfig(env=env_name, base_policy=str(policy_path), rtc=RTCConfig("exp", 5.0))
     by_delay = base_success_by_delay(fc, range(fc.timing.e + 1), delay_episodes, seed=cfg.seed)
-    card = model_card(policy_path, by_delay, delay_episodes)
+    card = model_card(policy_path, by_delay, delay_episodes, cfg)
     out = policy_path.parent
     checkpoint.write_json(out / "base_success_by_delay.json", {"episodes": delay_episodes, "success": by_delay})
     checkpoint.atomic_write_bytes(out / "MODEL_CARD.md", card.encode())
