@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 
@@ -273,3 +274,18 @@ def test_finetuning_env_takes_the_action_noise():
     o2 = env.step(s, a, jax.random.PRNGKey(2))[1]
     o0 = registry.make_env("kinetix/l/mjc_swimmer").step(s, a, jax.random.PRNGKey(1))[1]
     assert not np.array_equal(np.asarray(o1), np.asarray(o2)) and not np.array_equal(np.asarray(o1), np.asarray(o0))
+
+
+@pytest.mark.parametrize("level", ["l/mjc_swimmer", "l/mjc_walker", "l/car_launch"])
+def test_shipped_base_policies_match_their_levels(level):
+    from arli import presets, train
+    from arli.envs import registry
+
+    env_name = f"kinetix/{level}"
+    cfg = dataclasses.replace(presets.get_preset("cpu_kinetix"), env=env_name)
+    policy, meta = train.load_base_policy(cfg, registry.make_env(env_name))
+    assert meta["env"] == env_name and meta["bc_epochs"] == 5
+    assert policy.config.num_steps == 5 and policy.config.H == 8
+    assert 0 < len(meta["obs_varying_features"]) < policy.config.obs_dim  # for cpu_kinetix's rl_obs="varying"
+    card = registry.base_policy_path(env_name).with_suffix(".md").read_text()
+    assert card.startswith(f"# Base policy for {env_name}") and "| 4 |" in card

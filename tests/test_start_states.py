@@ -56,7 +56,8 @@ def test_shoot_finds_verified_solutions_on_toy():
     actions, lengths, stats = search.shoot(env, seed=3, num_solutions=4, batch=64, segments=40, max_batches=4, log=lambda s: None)
     assert actions.shape == (4, env.max_steps, 1) and stats["solutions"] == 4
     assert stats["tried"] % 64 == 0 and 0 < stats["solve_fraction"] <= 1
-    solved, end = jax.vmap(lambda a: search._outcomes(env, a))(jnp.asarray(actions))
+    solved, end, failed = jax.vmap(lambda a: search._outcomes(env, a))(jnp.asarray(actions))
+    assert not bool(failed.any())
     assert bool(solved.all())
     np.testing.assert_array_equal(np.asarray(end), lengths)
     again = search.shoot(env, seed=3, num_solutions=4, batch=64, segments=40, max_batches=4, log=lambda s: None)
@@ -68,8 +69,11 @@ def test_car_launch_sequence_solves_and_replays():
     a = np.zeros((env.max_steps, env.action_dim), np.float32)
     a[:, 0] = np.repeat(CAR_LAUNCH_WHEELS, 16)
     a[:, 1] = np.repeat(CAR_LAUNCH_ARM, 16)
-    solved, end = jax.jit(lambda x: search._outcomes(env, x))(a)
-    assert bool(solved) and int(end) == 66
+    solved, end, failed = jax.jit(lambda x: search._outcomes(env, x))(a)
+    assert bool(solved) and int(end) == 66 and not bool(failed)
+    falls = a.copy()
+    falls[:, :2] = [-1.0, 0.0]  # full speed ahead, arm still: the car drops into the gap
+    assert bool(jax.jit(lambda x: search._outcomes(env, x))(falls)[2])
     assert not bool(jax.jit(lambda x: search._outcomes(env, x))(np.zeros_like(a))[0])
     states, obs = search.trajectory_states(env, a[None], np.array([66]))
     np.testing.assert_array_equal(np.asarray(states.timestep), np.arange(66))
