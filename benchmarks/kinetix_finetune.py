@@ -54,7 +54,14 @@ def main() -> None:
     p.add_argument("--no-batch-methods", dest="batch_methods", action="store_false",
                    help="one program per method instead of one per group of equal shapes")
     p.add_argument("--out", default="results/kinetix/finetune")
+    p.add_argument("--plot-only", action="store_true", help="redraw the per-task plots of an existing summary.json")
     args = p.parse_args()
+    if args.plot_only:
+        summary = json.loads((Path(args.out) / "summary.json").read_text())
+        for task, rec in summary["tasks"].items():
+            view = {"methods": rec["methods"], "d": summary["d"], "d_rl": summary["d_rl"], "seeds": summary["seeds"]}
+            compare.plot(view, Path(args.out) / f"{task.replace('/', '_')}.png", f"{task} ({summary['preset']})")
+        return
     cfg = presets.get_preset(args.preset)
     if args.env_steps:
         cfg = dataclasses.replace(cfg, env_steps=args.env_steps)

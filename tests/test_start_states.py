@@ -69,12 +69,12 @@ def test_car_launch_sequence_solves_and_replays():
     a = np.zeros((env.max_steps, env.action_dim), np.float32)
     a[:, 0] = np.repeat(CAR_LAUNCH_WHEELS, 16)
     a[:, 1] = np.repeat(CAR_LAUNCH_ARM, 16)
-    solved, end, failed = jax.jit(lambda x: search._outcomes(env, x))(a)
-    assert bool(solved) and int(end) == 66 and not bool(failed)
     falls = a.copy()
     falls[:, :2] = [-1.0, 0.0]  # full speed ahead, arm still: the car drops into the gap
-    assert bool(jax.jit(lambda x: search._outcomes(env, x))(falls)[2])
-    assert not bool(jax.jit(lambda x: search._outcomes(env, x))(np.zeros_like(a))[0])
+    solved, end, failed = jax.jit(jax.vmap(lambda x: search._outcomes(env, x)))(np.stack([a, falls, np.zeros_like(a)]))
+    assert bool(solved[0]) and int(end[0]) == 66 and not bool(failed[0])
+    assert bool(failed[1]) and not bool(solved[1])
+    assert not bool(solved[2]) and not bool(failed[2])  # standing still: a time-out
     states, obs = search.trajectory_states(env, a[None], np.array([66]))
     np.testing.assert_array_equal(np.asarray(states.timestep), np.arange(66))
     np.testing.assert_array_equal(np.asarray(obs[0]), np.asarray(env.reset(jax.random.PRNGKey(0))[1]))

@@ -10,7 +10,9 @@ from arli import checkpoint
 
 
 def style(ax, xlabel: str, ylabel: str, title: str | None = None) -> None:
-    """The house look of a success plot: labels, optional title, light grid, small legend."""
+    """The house look of a success plot: labels, optional title, light grid, small legend, and the
+    y axis spanning the rates 0 to 1."""
+    ax.set_ylim(-0.03, 1.03)
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     if title:
