@@ -37,3 +37,36 @@ class Env(Protocol):
     ) -> tuple[EnvState, jax.Array, jax.Array, jax.Array, dict[str, jax.Array]]: ...
 
     def hold_action(self, state: EnvState) -> jax.Array: ...
+
+
+class Wrapper:
+    """Delegates the protocol to `self.env` (a field of the subclass); a wrapper overrides what it
+    changes."""
+
+    env: Env
+
+    @property
+    def obs_dim(self) -> int:
+        return self.env.obs_dim
+
+    @property
+    def action_dim(self) -> int:
+        return self.env.action_dim
+
+    @property
+    def max_steps(self) -> int:
+        return self.env.max_steps
+
+    @property
+    def action_low(self) -> float:
+        return float(getattr(self.env, "action_low", -1.0))
+
+    @property
+    def action_high(self) -> float:
+        return float(getattr(self.env, "action_high", 1.0))
+
+    def step(self, state, action: jax.Array, key: jax.Array):
+        return self.env.step(state, action, key)
+
+    def hold_action(self, state) -> jax.Array:
+        return self.env.hold_action(state)

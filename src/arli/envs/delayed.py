@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from arli.envs.base import Env, EnvState
+from arli.envs.base import Env, EnvState, Wrapper
 
 
 @struct.dataclass
@@ -27,7 +27,7 @@ class DelayedState:
 
 
 @dataclasses.dataclass(frozen=True)
-class DelayedObs:
+class DelayedObs(Wrapper):
     """`env` observed with a k-step delay plus the k actions in flight (see module docstring)."""
 
     env: Env
@@ -40,22 +40,6 @@ class DelayedObs:
     @property
     def obs_dim(self) -> int:
         return self.env.obs_dim + self.k * self.env.action_dim
-
-    @property
-    def action_dim(self) -> int:
-        return self.env.action_dim
-
-    @property
-    def max_steps(self) -> int:
-        return self.env.max_steps
-
-    @property
-    def action_low(self) -> float:
-        return float(getattr(self.env, "action_low", -1.0))
-
-    @property
-    def action_high(self) -> float:
-        return float(getattr(self.env, "action_high", 1.0))
 
     def _observe(self, s: DelayedState) -> jax.Array:
         return jnp.concatenate([s.obs_hist[self.k], s.act_hist.reshape(-1)])

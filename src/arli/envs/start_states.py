@@ -19,11 +19,11 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from arli.envs.base import Env
+from arli.envs.base import Env, Wrapper
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class StartStates:
+class StartStates(Wrapper):
     """`env` reset to a pool state with probability `prob` (see module docstring)."""
 
     env: Env
@@ -44,26 +44,6 @@ class StartStates:
         if not 0.0 <= self.prob <= 1.0:
             raise ValueError(f"StartStates: prob must be in [0, 1], got {self.prob}")
 
-    @property
-    def obs_dim(self) -> int:
-        return self.env.obs_dim
-
-    @property
-    def action_dim(self) -> int:
-        return self.env.action_dim
-
-    @property
-    def max_steps(self) -> int:
-        return self.env.max_steps
-
-    @property
-    def action_low(self) -> float:
-        return float(getattr(self.env, "action_low", -1.0))
-
-    @property
-    def action_high(self) -> float:
-        return float(getattr(self.env, "action_high", 1.0))
-
     def reset(self, key: jax.Array):
         k_env, k_pick, k_index = jax.random.split(key, 3)
         state, obs = self.env.reset(k_env)
@@ -71,9 +51,3 @@ class StartStates:
         pick = jax.random.uniform(k_pick) < self.prob
         state = jax.tree_util.tree_map(lambda a, pool: jnp.where(pick, pool[i], a), state, self.states)
         return state, jnp.where(pick, self.obs[i], obs)
-
-    def step(self, state, action: jax.Array, key: jax.Array):
-        return self.env.step(state, action, key)
-
-    def hold_action(self, state) -> jax.Array:
-        return self.env.hold_action(state)
