@@ -345,7 +345,6 @@ def finetune_batch(cfgs, run_dirs, resume: bool = False, progress: bool = True) 
 def _summary(run: _Run, batch: list[str], digest: str, wall_s: float) -> dict:
     """A run's final summary: last evaluation, base success, curves (summary.json)."""
     h = run.history
-    sampled = [x for x in h if "eval/success_sampled" in x]  # rows of a run that evaluated sampled noise
     return {
         "method": run.cfg.method,
         "seeds": list(run.cfg.seeds),
@@ -354,22 +353,21 @@ def _summary(run: _Run, batch: list[str], digest: str, wall_s: float) -> dict:
         "base_success": h[0]["eval/base_success"],
         "base_policy_sha256": digest,
         "train_success": h[-1]["train/cumulative_episode_success"],
-        "curve": [[x["env_steps_mean"], float(np.mean(x["eval/success"])), _stderr(x["eval/success"])] for x in h],
-        "train_curve": _train_curve(h),
-        **({"final_success_sampled": h[-1]["eval/success_sampled"],
-            "curve_sampled": [[x["env_steps_mean"], float(np.mean(x["eval/success_sampled"])), _stderr(x["eval/success_sampled"])]
-                              for x in sampled]} if "eval/success_sampled" in h[-1] else {}),
+        "curve": _curve(h, "eval/success"),
+        "train_curve": _curve(h, "train/episode_success"),
+        **({"final_success_sampled": h[-1]["eval/success_sampled"], "curve_sampled": _curve(h, "eval/success_sampled")}
+           if "eval/success_sampled" in h[-1] else {}),
         "batched_with": [m for m in batch if m != run.cfg.method],
         "wall_s": wall_s,
     }
 
 
-def _train_curve(history: list[dict]) -> list[list[float]]:
-    """[env_steps, mean, stderr] of the windowed training-episode success over the seeds where
-    episodes ended (rows where none did are left out)."""
+def _curve(history: list[dict], key: str) -> list[list[float]]:
+    """[env_steps, mean, stderr] over seeds of the metric `key` per row, leaving out rows without
+    it and seeds where it is None (`train/episode_success` where no episode ended)."""
     out = []
     for h in history:
-        x = [v for v in h.get("train/episode_success", []) if v is not None]
+        x = [v for v in h.get(key, []) if v is not None]
         if x:
             out.append([h["env_steps_mean"], float(np.mean(x)), _stderr(x)])
     return out
