@@ -53,9 +53,13 @@ def main() -> None:
     p.add_argument("--ray-address", default=None)
     p.add_argument("--no-batch-methods", dest="batch_methods", action="store_false",
                    help="one program per method instead of one per group of equal shapes")
-    p.add_argument("--out", default="results/kinetix/finetune")
+    p.add_argument("--out", default=None,
+                   help="results folder (default results/kinetix/finetune, with _noise<N> appended for env noise)")
     p.add_argument("--plot-only", action="store_true", help="redraw the per-task plots of an existing summary.json")
     args = p.parse_args()
+    if args.out is None:
+        # a run with env noise never merges with a noise-free summary, so it must not overwrite one
+        args.out = "results/kinetix/finetune" + (f"_noise{args.env_action_noise:g}" if args.env_action_noise else "")
     if args.plot_only:
         summary = json.loads((Path(args.out) / "summary.json").read_text())
         for task, rec in summary["tasks"].items():

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from arli import checkpoint
+from arli.config import ConfigError
 from arli.envs.delayed import DelayedObs
 from arli.envs.kinetix import KinetixConfig, make_kinetix
 from arli.envs.start_states import StartStates
@@ -64,6 +65,8 @@ class PretrainConfig:
     """Probability that a PPO episode starts from a state on a shooting solution."""
     shooting_batches: int = 64
     """At most this many batches of 1024 sequences are shot for `expert_start_solutions`."""
+    expert_eval_episodes: int = 256
+    """Episodes of the expert's evaluation from the level's start, recorded with the expert."""
     bc_epochs: int = 5
     """BC epochs (deliberately early, as ARLI's base policy)."""
     bc_hidden: int = 256
@@ -76,6 +79,34 @@ class PretrainConfig:
     """Euler denoising steps of the base policy."""
     seed: int = 0
     """Seed of every stage."""
+
+
+# The config fields each stage's output depends on (a stage's inputs include the earlier stages').
+_STAGES = (
+    ("expert.msgpack", ("level", "ppo", "expert_obs_delay", "expert_dense_scale", "expert_start_solutions",
+                        "expert_start_prob", "shooting_batches", "expert_eval_episodes", "seed")),
+    ("demos.npz", ("demos", "env_action_noise")),
+    ("policy.msgpack", ("bc_epochs", "bc_hidden", "bc_depth", "bc_lr", "num_steps")),
+)
+
+
+def _check_work_dir(out: Path, cfg: PretrainConfig) -> None:
+    """Refuse to continue a work directory whose finished stages were made with other settings
+    (they would be skipped silently); fields the saved record lacks are not compared."""
+    record = out / "pretrain_config.json"
+    if not record.exists():
+        return
+    saved = json.loads(record.read_text())["config"]
+    now = json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
+    fields: list[str] = []
+    for name, deps in _STAGES:
+        fields += deps
+        if (out / name).exists():
+            diff = [k for k in fields if k in saved and saved[k] != now[k]]
+            if diff:
+                raise ConfigError(
+                    f"{out / name} was made with other settings ({', '.join(diff)} differ from "
+                    f"{record}); use another --work-dir, or delete {name} and the stages after it to redo them")
 
 
 def _level_dir(cfg: PretrainConfig) -> Path:
@@ -116,6 +147,7 @@ def pretrain(cfg: PretrainConfig) -> Path:
     """Run (or continue) the pipeline; returns the path of the BC base policy."""
     out = _level_dir(cfg)
     out.mkdir(parents=True, exist_ok=True)
+    _check_work_dir(out, cfg)
     checkpoint.write_json(out / "pretrain_config.json", checkpoint.config_record(cfg))
     expert_path, demos_path, policy_path = out / "expert.msgpack", out / "demos.npz", out / "policy.msgpack"
     t0 = time.time()
@@ -127,7 +159,7 @@ def pretrain(cfg: PretrainConfig) -> Path:
         ckpt = out / "expert.ckpt.msgpack"  # an interrupted expert continues from here
         model, history = ppo.train_ppo(env, cfg.ppo, cfg.seed, log_fn=ppo.jsonl_logger(str(expert_path) + ".jsonl"),
                                        checkpoint_path=ckpt)
-        result = ppo.evaluate(_expert_env(cfg), model, 256, seed=cfg.seed + 1)
+        result = ppo.evaluate(_expert_env(cfg), model, cfg.expert_eval_episodes, seed=cfg.seed + 1)
         meta = {"env": {"level": cfg.level, "max_steps": 256, "obs_delay": cfg.expert_obs_delay,
                         "dense_scale": cfg.expert_dense_scale, "start_solutions": cfg.expert_start_solutions,
                         "start_prob": cfg.expert_start_prob}, "seed": cfg.seed,
@@ -180,7 +212,7 @@ def model_card(policy_path: Path, success_by_delay: dict, episodes: int, cfg: Pr
   {meta.get('expert_env_steps')} env steps, acting on
   (s_(t-k), a_(t-k:t)) with observation delay k = {meta.get('expert_obs_delay', 0)};
   solve rate {meta.get('expert', {}).get('eval/solve_rate')} deterministic and {meta.get('expert', {}).get('eval/solve_rate_stochastic')} with sampled actions
-  over 256 episodes from the level's start (sparse reward).{start}
+  over {meta.get('expert', {}).get('eval/episodes', 256)} episodes from the level's start (sparse reward).{start}
 - Demonstrations: {meta.get('demo_samples')} chunks (H = 8) from successful expert episodes with Gaussian
   action noise {meta.get('env_action_noise')} in the env; expert success while collecting {meta.get('demo_expert_success')}.
 - BC: flow matching, {meta.get('bc_epochs')} epochs, 5 Euler steps; final loss {np.round(meta.get('bc_loss', [np.nan])[-1], 4)}.

@@ -439,7 +439,8 @@ def evaluate(env, model: ActorCritic, num_envs: int = 256, seed: int = 0) -> dic
     run = jax.jit(jax.vmap(episodes, in_axes=(None, 0, 0)))
     ret, solved = jax.device_get(run(model, jax.random.split(jax.random.PRNGKey(seed), 2), jnp.array([0.0, 1.0])))
     return {"eval/return": float(ret[0]), "eval/solve_rate": float(solved[0]),
-            "eval/return_stochastic": float(ret[1]), "eval/solve_rate_stochastic": float(solved[1])}
+            "eval/return_stochastic": float(ret[1]), "eval/solve_rate_stochastic": float(solved[1]),
+            "eval/episodes": num_envs}
 
 
 @dataclasses.dataclass(frozen=True)

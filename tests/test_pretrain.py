@@ -1,0 +1,71 @@
+"""`arli pretrain` end to end on a real level at a tiny budget: stages, resume, and the work-dir guard."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+
+from arli import train
+from arli.config import ConfigError
+from arli.envs import registry
+from arli.policies import flow
+from arli.presets import FinetuneConfig
+from arli.pretrain import demos, ppo
+from arli.pretrain.kinetix import PretrainConfig, model_card, pretrain
+
+
+def _tiny(tmp_path) -> PretrainConfig:
+    return PretrainConfig(
+        level="l/mjc_swimmer", work_dir=str(tmp_path),
+        ppo=ppo.PPOConfig(num_envs=4, num_steps=8, num_minibatches=2, update_epochs=1, total_timesteps=32, hidden=8),
+        # an untrained expert solves nothing, so keep every episode
+        demos=demos.DemoConfig(num_envs=4, num_steps=24, H=8, successful_only=False),
+        expert_eval_episodes=2, bc_epochs=1, bc_hidden=16, bc_depth=1,
+    )
+
+
+def test_pipeline_end_to_end_resumes_and_guards_its_work_dir(tmp_path):
+    cfg = _tiny(tmp_path)
+    policy_path = pretrain(cfg)
+    out = policy_path.parent
+    assert out == tmp_path / "l_mjc_swimmer_k4"
+    stages = [out / n for n in ("expert.msgpack", "demos.npz", "policy.msgpack")]
+    assert all(p.exists() for p in stages) and (out / "pretrain_config.json").exists()
+    assert not (out / "expert.ckpt.msgpack").exists()  # the PPO checkpoint is dropped once the expert is saved
+
+    _, _, expert_meta = ppo.load_expert(out / "expert.msgpack")
+    assert expert_meta["env"]["obs_delay"] == 4 and expert_meta["eval/episodes"] == 2
+    data, _ = demos.load_demos(out / "demos.npz")
+    policy, meta = flow.load_policy(policy_path)
+    assert meta["demo_samples"] == data["obs"].shape[0] > 0 and meta["bc_epochs"] == 1
+    # the base policy drives the level it was made for
+    env = registry.make_env("kinetix/l/mjc_swimmer")
+    loaded, _ = train.load_base_policy(FinetuneConfig(env="kinetix/l/mjc_swimmer", base_policy=str(policy_path)), env)
+    assert loaded.config.obs_dim == env.obs_dim and loaded.config.H == 8
+    card = model_card(policy_path, {"0": {"async": 0.5, "rtc": 0.25, "sync": 0.125}}, 4, cfg)
+    assert "| 0 | 0.500 | 0.250 | 0.125 |" in card and f"{meta['demo_samples']} chunks" in card
+
+    # a finished pipeline skips every stage; a deleted stage is redone alone, with the same result
+    mtimes = [p.stat().st_mtime_ns for p in stages]
+    assert pretrain(cfg) == policy_path and [p.stat().st_mtime_ns for p in stages] == mtimes
+    params = jax.tree_util.tree_leaves(policy)
+    policy_path.unlink()
+    pretrain(cfg)
+    assert [p.stat().st_mtime_ns for p in stages[:2]] == mtimes[:2]
+    for a, b in zip(params, jax.tree_util.tree_leaves(flow.load_policy(policy_path)[0])):
+        np.testing.assert_array_equal(a, b)
+
+    # other settings for a finished stage are refused, not silently skipped
+    with pytest.raises(ConfigError, match="bc_epochs"):
+        pretrain(dataclasses.replace(cfg, bc_epochs=2))
+    with pytest.raises(ConfigError, match="expert_start_prob"):
+        pretrain(dataclasses.replace(cfg, expert_start_prob=0.25))
+    with pytest.raises(ConfigError, match="env_action_noise"):
+        pretrain(dataclasses.replace(cfg, env_action_noise=0.0))
+    # once the stage that depends on the change is deleted, the pipeline redoes it
+    policy_path.unlink()
+    pretrain(dataclasses.replace(cfg, bc_epochs=2))
+    assert flow.load_policy(policy_path)[1]["bc_epochs"] == 2
