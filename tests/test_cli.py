@@ -40,6 +40,8 @@ def test_finetune_resume_eval_plot(tmp_path, capsys):
         (["finetune", "--preset", "debug_toy", "--method", "bogus"], "choose one of"),
         (["finetune", "--preset", "debug_toy", "--base-policy", "/nonexistent/p.msgpack"], "/nonexistent/p.msgpack"),
         (["eval", "--run-dir", "/nonexistent/run"], "config.json"),
+        (["pretrain", "kinetix/l/mjc_swimmer", "--preset", "gpu"], "unknown pretrain preset"),
+        (["pretrain", "toy"], "kinetix/<level>"),
     ],
 )
 def test_bad_input_gives_one_clear_error(tmp_path, args, fragment):
@@ -108,3 +110,12 @@ def test_compare_workers_end_when_their_parent_is_killed(tmp_path):
     while alive(worker) and time.time() < deadline:
         time.sleep(0.2)
     assert not alive(worker)
+
+
+def test_pretrain_presets_set_the_budget_and_fields_override_them():
+    cpu = cli._pretrain_args(["kinetix/l/car_launch"])
+    assert cpu.config.level == "l/car_launch" and cpu.config.work_dir == "runs/pretrain"
+    rtc = cli._pretrain_args(["kinetix/l/car_launch", "--preset", "rtc", "--bc-epochs", "32"]).config
+    assert rtc.level == "l/car_launch" and rtc.work_dir == "runs/pretrain_rtc" and rtc.bc_epochs == 32
+    assert rtc.ppo.total_timesteps == 65_536_000 and rtc.ppo.num_iterations == 500
+    assert rtc.demos.num_envs * rtc.demos.num_steps == 1_048_576 and rtc.bc_batch_size == 512

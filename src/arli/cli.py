@@ -97,17 +97,22 @@ class CompareArgs(Compare):
     """The run configuration (defaults come from --preset)."""
 
 
-def _preset_cli(preset_default: str, args: list[str]):
-    """Two-pass parse: find --preset, then let tyro override that preset's fields."""
-    from arli import presets
-
-    preset = preset_default
+def _preset_name(default: str, args: list[str]) -> str:
+    """The value of --preset in `args` (first pass of a two-pass parse), else `default`."""
+    preset = default
     for i, a in enumerate(args):
         if a == "--preset" and i + 1 < len(args):
             preset = args[i + 1]
         elif a.startswith("--preset="):
             preset = a.split("=", 1)[1]
-    return presets.get_preset(preset)
+    return preset
+
+
+def _preset_cli(preset_default: str, args: list[str]):
+    """Two-pass parse: find --preset, then let tyro override that preset's fields."""
+    from arli import presets
+
+    return presets.get_preset(_preset_name(preset_default, args))
 
 
 def _finetune(args: list[str]) -> None:
@@ -213,25 +218,37 @@ def _demo(a: Demo) -> None:
 class PretrainArgs:
     """Build a Kinetix base policy: PPO expert -> demonstrations -> BC -> success at d = 0..4."""
 
+    preset: str = "cpu"
+    """Pipeline preset: cpu (about an hour on 2 cores) or rtc (the RTC pipeline's budgets, a GPU
+    preset); fields below override it."""
     config: Annotated[PretrainConfig, tyro.conf.arg(name="")] = PretrainConfig()
-    """Pipeline settings (CPU budget by default)."""
+    """Pipeline settings (defaults come from --preset)."""
     ship: bool = False
     """Copy the policy and its model card into the package's shipped assets."""
     delay_episodes: int = 512
     """Episodes per delay and execution mode for the model card."""
 
 
-def _pretrain(args: list[str]) -> None:
+def _pretrain_args(args: list[str]) -> PretrainArgs:
+    """`arli pretrain [kinetix/<level>] [--preset P] [overrides]` parsed, the level folded into the config."""
+    from arli.pretrain import kinetix
+
     env = None
     if args and not args[0].startswith("-"):
         env, args = args[0], args[1:]
         if not env.startswith("kinetix/"):
             raise ConfigError(f"pretrain builds Kinetix base policies (kinetix/<level>); got {env!r}. For the toy task use train-base")
-    a = tyro.cli(PretrainArgs, args=args, prog="arli pretrain", description=PretrainArgs.__doc__)
-    cfg = a.config if env is None else dataclasses.replace(a.config, level=env.removeprefix("kinetix/"))
+    base = kinetix.get_preset(_preset_name("cpu", args))
+    a = tyro.cli(PretrainArgs, args=args, default=PretrainArgs(config=base), prog="arli pretrain",
+                 description=PretrainArgs.__doc__)
+    return a if env is None else dataclasses.replace(a, config=dataclasses.replace(a.config, level=env.removeprefix("kinetix/")))
+
+
+def _pretrain(args: list[str]) -> None:
     from arli.pretrain.kinetix import finish
 
-    finish(cfg, ship=a.ship, delay_episodes=a.delay_episodes)
+    a = _pretrain_args(args)
+    finish(a.config, ship=a.ship, delay_episodes=a.delay_episodes)
 
 
 COMMANDS = {

@@ -75,10 +75,35 @@ class PretrainConfig:
     """Hidden layers of the flow policy's MLPs."""
     bc_lr: float = 3e-4
     """BC Adam learning rate."""
+    bc_batch_size: int = 256
+    """BC minibatch size."""
     num_steps: int = 5
     """Euler denoising steps of the base policy."""
     seed: int = 0
     """Seed of every stage."""
+
+
+PRESETS: dict[str, PretrainConfig] = {
+    # One level end to end in about an hour on 2 CPU cores (PPO ~4-6M steps, 262k demo transitions).
+    "cpu": PretrainConfig(),
+    # The RTC pipeline's budgets, for a GPU: 65.5M PPO steps (2048 envs x 64 steps x 500 iterations),
+    # ~1M demonstration transitions (256 envs x 4096 steps), BC minibatches of 512. Still one PPO seed
+    # (RTC: the best of 8, RPO) and the delay-aware expert (--expert-obs-delay 0 gives RTC's plain
+    # one); 5 BC epochs, the checkpoint of RTC's 32 that ARLI finetuned (--bc-epochs 32 for RTC's own).
+    "rtc": PretrainConfig(
+        work_dir="runs/pretrain_rtc",
+        ppo=ppo.PPOConfig(total_timesteps=65_536_000, num_envs=2048),
+        demos=demos_mod.DemoConfig(num_envs=256, num_steps=4096),
+        bc_batch_size=512,
+    ),
+}
+
+
+def get_preset(name: str) -> PretrainConfig:
+    """A pipeline preset by name, with the list of names on error."""
+    if name not in PRESETS:
+        raise ConfigError(f"unknown pretrain preset {name!r}; available: {', '.join(sorted(PRESETS))}")
+    return PRESETS[name]
 
 
 # The config fields each stage's output depends on (a stage's inputs include the earlier stages').
@@ -86,7 +111,7 @@ _STAGES = (
     ("expert.msgpack", ("level", "ppo", "expert_obs_delay", "expert_dense_scale", "expert_start_solutions",
                         "expert_start_prob", "shooting_batches", "expert_eval_episodes", "seed")),
     ("demos.npz", ("demos", "env_action_noise")),
-    ("policy.msgpack", ("bc_epochs", "bc_hidden", "bc_depth", "bc_lr", "num_steps")),
+    ("policy.msgpack", ("bc_epochs", "bc_hidden", "bc_depth", "bc_lr", "bc_batch_size", "num_steps")),
 )
 
 
@@ -182,7 +207,8 @@ def pretrain(cfg: PretrainConfig) -> Path:
             obs_dim=data["obs"].shape[1], action_dim=data["actions"].shape[2], H=data["actions"].shape[1],
             hidden=cfg.bc_hidden, depth=cfg.bc_depth, num_steps=cfg.num_steps,
         )
-        policy, losses = flow.train_bc(fc, data["obs"], data["actions"], seed=cfg.seed, epochs=cfg.bc_epochs, lr=cfg.bc_lr)
+        policy, losses = flow.train_bc(fc, data["obs"], data["actions"], seed=cfg.seed, epochs=cfg.bc_epochs, lr=cfg.bc_lr,
+                                       batch_size=cfg.bc_batch_size)
         meta = {
             "env": f"kinetix/{cfg.level}", "expert": {k: v for k, v in expert_meta.items() if k.startswith("eval/")},
             "expert_env_steps": expert_meta.get("env_steps"), "demo_samples": int(data["obs"].shape[0]),
