@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from flax import nnx
 
 from arli.envs.kinetix import KinetixConfig, _load, available_levels, make_kinetix, resolve_level
 from arli.envs.toy import ToyEnv
@@ -129,6 +130,26 @@ def test_ppo_interrupted_then_resumed_ends_as_uninterrupted(tmp_path):
     np.testing.assert_array_equal(model.mean_action(obs), ref.mean_action(obs))
     with pytest.raises(ValueError, match="different config"):
         ppo.train_ppo(env, cfg, seed=3, progress=False, checkpoint_path=ckpt)
+
+
+def test_ppo_starts_from_an_init_expert(tmp_path):
+    env = ToyEnv(fall_steps=8)
+    first, _ = ppo.train_ppo(env, _tiny_ppo(hidden=16), seed=0, progress=False)
+    # with a zero learning rate the run keeps the init's parameters, not its own seed's
+    still, _ = ppo.train_ppo(env, _tiny_ppo(hidden=16, lr=0.0), seed=1, progress=False, init=first)
+    for a, b in zip(jax.tree_util.tree_leaves(nnx.state(first)), jax.tree_util.tree_leaves(nnx.state(still))):
+        np.testing.assert_array_equal(a, b)
+    fresh, _ = ppo.train_ppo(env, _tiny_ppo(hidden=16, lr=0.0), seed=1, progress=False)
+    assert not all(np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves(nnx.state(first)),
+                                                        jax.tree_util.tree_leaves(nnx.state(fresh))))
+    with pytest.raises(ValueError, match="do not match"):
+        ppo.train_ppo(env, _tiny_ppo(hidden=8), seed=0, progress=False, init=first)
+    # a checkpoint made from one init is not resumed from another
+    ckpt = tmp_path / "ppo.ckpt"
+    ppo.train_ppo(env, _tiny_ppo(hidden=16, total_timesteps=384), seed=0, progress=False, init=first,
+                  checkpoint_path=ckpt, checkpoint_every=1)
+    with pytest.raises(ValueError, match="different config"):
+        ppo.train_ppo(env, _tiny_ppo(hidden=16, total_timesteps=384), seed=0, progress=False, checkpoint_path=ckpt)
 
 
 def test_gae_matches_loop():

@@ -65,6 +65,10 @@ class PretrainConfig:
     """Probability that a PPO episode starts from a state on a shooting solution."""
     shooting_batches: int = 64
     """At most this many batches of 1024 sequences are shot for `expert_start_solutions`."""
+    expert_init: str | None = None
+    """Start PPO from this expert (an expert.msgpack of the same architecture) instead of from scratch,
+    with a fresh optimizer: to train a finished expert longer, or on with other coefficients
+    (e.g. `--ppo.ent-coef 0`). Use another --work-dir than the expert's own."""
     expert_eval_episodes: int = 256
     """Episodes of the expert's evaluation from the level's start, recorded with the expert."""
     bc_epochs: int = 5
@@ -109,7 +113,7 @@ def get_preset(name: str) -> PretrainConfig:
 # The config fields each stage's output depends on (a stage's inputs include the earlier stages').
 _STAGES = (
     ("expert.msgpack", ("level", "ppo", "expert_obs_delay", "expert_dense_scale", "expert_start_solutions",
-                        "expert_start_prob", "shooting_batches", "expert_eval_episodes", "seed")),
+                        "expert_start_prob", "shooting_batches", "expert_init", "expert_eval_episodes", "seed")),
     ("demos.npz", ("demos", "env_action_noise")),
     ("policy.msgpack", ("bc_epochs", "bc_hidden", "bc_depth", "bc_lr", "bc_batch_size", "num_steps")),
 )
@@ -182,13 +186,21 @@ def pretrain(cfg: PretrainConfig) -> Path:
             env = _with_start_states(cfg, env, out / "shooting.npz")
         print(f"[1/3] PPO expert on {cfg.level} (observation delay {cfg.expert_obs_delay}): {cfg.ppo.total_timesteps} steps")
         ckpt = out / "expert.ckpt.msgpack"  # an interrupted expert continues from here
+        init, init_meta = None, {}
+        if cfg.expert_init:
+            if Path(cfg.expert_init).resolve() == expert_path.resolve():
+                raise ConfigError(f"--expert-init {cfg.expert_init} is this work directory's own expert; use another --work-dir")
+            init, _, init_meta = ppo.load_expert(cfg.expert_init)
+            print(f"      from {cfg.expert_init} ({init_meta.get('env_steps')} env steps)")
         model, history = ppo.train_ppo(env, cfg.ppo, cfg.seed, log_fn=ppo.jsonl_logger(str(expert_path) + ".jsonl"),
-                                       checkpoint_path=ckpt)
+                                       checkpoint_path=ckpt, init=init)
         result = ppo.evaluate(_expert_env(cfg), model, cfg.expert_eval_episodes, seed=cfg.seed + 1)
         meta = {"env": {"level": cfg.level, "max_steps": 256, "obs_delay": cfg.expert_obs_delay,
                         "dense_scale": cfg.expert_dense_scale, "start_solutions": cfg.expert_start_solutions,
                         "start_prob": cfg.expert_start_prob}, "seed": cfg.seed,
-                "env_steps": history["env_steps"][-1], **result}
+                "env_steps": history["env_steps"][-1] + init_meta.get("env_steps", 0), **result}
+        if cfg.expert_init:
+            meta["init"] = {"path": cfg.expert_init, "env_steps": init_meta.get("env_steps")}
         ppo.save_expert(expert_path, model, cfg.ppo, meta)
         ckpt.unlink(missing_ok=True)
         print(json.dumps(result))
@@ -211,7 +223,7 @@ def pretrain(cfg: PretrainConfig) -> Path:
                                        batch_size=cfg.bc_batch_size)
         meta = {
             "env": f"kinetix/{cfg.level}", "expert": {k: v for k, v in expert_meta.items() if k.startswith("eval/")},
-            "expert_env_steps": expert_meta.get("env_steps"), "demo_samples": int(data["obs"].shape[0]),
+            "expert_env_steps": expert_meta.get("env_steps"), "expert_init": expert_meta.get("init"), "demo_samples": int(data["obs"].shape[0]),
             "demo_expert_success": demo_stats.get("expert_success_rate"), "env_action_noise": cfg.env_action_noise,
             "expert_obs_delay": cfg.expert_obs_delay, "expert_dense_scale": cfg.expert_dense_scale, "bc_epochs": cfg.bc_epochs, "bc_loss": [float(x) for x in losses], "seed": cfg.seed,
             "obs_varying_features": demos_mod.varying_features(data["obs"]),
@@ -229,13 +241,15 @@ def model_card(policy_path: Path, success_by_delay: dict, episodes: int, cfg: Pr
     if cfg is not None and cfg.expert_start_solutions:
         start = (f"\n  PPO episodes started, with probability {cfg.expert_start_prob}, from a state on one of "
                  f"{cfg.expert_start_solutions} open-loop\n  solutions found by random shooting (`arli.pretrain.search`).")
+    init = meta.get("expert_init")
+    cont = f" (the first {init['env_steps']} those of {init['path']}, trained on)" if init else ""
     rows = "\n".join(
         f"| {d} | {r['async']:.3f} | {r['rtc']:.3f} | {r['sync']:.3f} |" for d, r in sorted(success_by_delay.items(), key=lambda x: int(x[0]))
     )
     return f"""# Base policy for {meta.get('env')}
 
 - Expert: PPO (2x256 tanh MLPs, dense distance reward on at scale {meta.get('expert_dense_scale') or "0.1 (the level's)"}),
-  {meta.get('expert_env_steps')} env steps, acting on
+  {meta.get('expert_env_steps')} env steps{cont}, acting on
   (s_(t-k), a_(t-k:t)) with observation delay k = {meta.get('expert_obs_delay', 0)};
   solve rate {meta.get('expert', {}).get('eval/solve_rate')} deterministic and {meta.get('expert', {}).get('eval/solve_rate_stochastic')} with sampled actions
   over {meta.get('expert', {}).get('eval/episodes', 256)} episodes from the level's start (sparse reward).{start}

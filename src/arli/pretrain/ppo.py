@@ -278,6 +278,7 @@ def _shard_envs(runner: Runner, num_envs: int) -> Runner:
 def train_ppo(
     env, config: PPOConfig = PPOConfig(), seed: int = 0, log_fn: Callable[[dict], None] | None = None,
     progress: bool = True, checkpoint_path: str | os.PathLike | None = None, checkpoint_every: int = 16,
+    init: ActorCritic | None = None,
 ) -> tuple[ActorCritic, dict[str, list[float]]]:
     """Train a PPO expert on `env` -> (ActorCritic, history: one entry per iteration in every list).
 
@@ -291,12 +292,24 @@ def train_ppo(
     that finds the file continues from it (same config and seed required) and replays the saved
     history rows to `log_fn` first, so an interrupted expert loses at most `checkpoint_every`
     iterations and ends with the same numbers as an uninterrupted one.
+
+    `init` starts from another expert's parameters (log-std included) instead of a fresh
+    initialisation, with a fresh optimizer and learning-rate schedule: an expert trained longer, or
+    on with other coefficients. Its architecture must match `config`'s.
     """
     from arli import checkpoint
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
     rng = jax.random.PRNGKey(seed)
     model = ActorCritic(env.obs_dim, env.action_dim, config, rngs=nnx.Rngs(jax.random.fold_in(rng, 0)))
+    if init is not None:
+        want, got = nnx.state(model), nnx.state(init)
+        shapes = lambda st: jax.tree_util.tree_map(np.shape, nnx.to_pure_dict(st))
+        if shapes(want) != shapes(got):
+            raise ValueError(f"PPO init: the expert's parameter shapes {shapes(got)} do not match this config's "
+                             f"{shapes(want)} (obs {env.obs_dim}, action {env.action_dim}, hidden {config.hidden}, "
+                             f"depth {config.depth})")
+        nnx.update(model, jax.tree_util.tree_map(lambda x: jnp.array(x, copy=True), got))  # the loop donates its buffers
     graphdef, params = nnx.split(model)
     tx = make_optimizer(config)
     env_state, obs = jax.vmap(env.reset)(jax.random.split(jax.random.fold_in(rng, 1), config.num_envs))
@@ -306,7 +319,11 @@ def train_ppo(
     )
     history: dict[str, list[float]] = {}
     start = 0
-    record = _Record(json.dumps({"ppo": config, "seed": seed}, default=str))
+    # the init's parameters enter the record as a checksum, so a resumed run starts from the same ones
+    run = {"ppo": config, "seed": seed}
+    if init is not None:
+        run["init"] = float(sum(jnp.abs(x).sum() for x in jax.tree_util.tree_leaves(params)))
+    record = _Record(json.dumps(run, default=str))
     if checkpoint_path is not None and os.path.exists(checkpoint_path):
         runner, meta = checkpoint.load(checkpoint_path, runner, config=record)
         start, history = meta["iteration"], meta["history"]
