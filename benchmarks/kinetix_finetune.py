@@ -39,6 +39,33 @@ def _base(methods: dict) -> dict:
             "base_success_rtc": float(np.mean(rtc)) if rtc else None}
 
 
+def _claim(methods: dict, key: str = "final_success_mean") -> dict:
+    """The paper's claim on one task, as gaps in final success: ARLI (with or without RTC) against
+    naive async DSRL (goal >= +0.2), against residual RL and against its base policy; and, to tell
+    the ARLI state's share from RTC's, each ARLI variant against the DSRL variant with the same
+    execution."""
+    f = {m: r[key] for m, r in methods.items() if r.get(key) is not None}
+    out = {}
+    for arli, dsrl in (("arli", "dsrl"), ("arli_rtc", "dsrl_rtc"), ("arli_rtc", "dsrl")):
+        if arli in f and dsrl in f:
+            out[f"{arli}_minus_{dsrl}"] = f[arli] - f[dsrl]
+    for arli in ("arli", "arli_rtc"):
+        if arli in f and "residual" in f:
+            out[f"{arli}_minus_residual"] = f[arli] - f["residual"]
+        if arli in f:
+            out[f"{arli}_minus_base"] = f[arli] - methods[arli]["base_success"]
+    return out
+
+
+def _derive(rec: dict) -> None:
+    """A task record's fields computed from its methods' numbers: base success and the claim's gaps
+    (also over the sampled-noise evaluation where every method has one)."""
+    rec.update(_base(rec["methods"]))
+    rec["claim"] = _claim(rec["methods"])
+    if all("final_success_sampled_mean" in r for r in rec["methods"].values()):
+        rec["claim_sampled"] = _claim(rec["methods"], "final_success_sampled_mean")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", default="cpu_kinetix")
@@ -55,7 +82,8 @@ def main() -> None:
                    help="one program per method instead of one per group of equal shapes")
     p.add_argument("--out", default=None,
                    help="results folder (default results/kinetix/finetune, with _noise<N> appended for env noise)")
-    p.add_argument("--plot-only", action="store_true", help="redraw the per-task plots of an existing summary.json")
+    p.add_argument("--plot-only", action="store_true",
+                   help="redraw the per-task plots of an existing summary.json and recompute its derived fields")
     args = p.parse_args()
     if args.out is None:
         # a run with env noise never merges with a noise-free summary, so it must not overwrite one
@@ -63,8 +91,10 @@ def main() -> None:
     if args.plot_only:
         summary = json.loads((Path(args.out) / "summary.json").read_text())
         for task, rec in summary["tasks"].items():
+            _derive(rec)
             view = {"methods": rec["methods"], "d": summary["d"], "d_rl": summary["d_rl"], "seeds": summary["seeds"]}
             compare.plot(view, Path(args.out) / f"{task.replace('/', '_')}.png", f"{task} ({summary['preset']})")
+        checkpoint.write_json(Path(args.out) / "summary.json", summary)
         return
     cfg = presets.get_preset(args.preset)
     if args.env_steps:
@@ -90,7 +120,7 @@ def main() -> None:
             rec.setdefault("command", previous.get("command"))
             for r in rec["methods"].values():
                 r.setdefault("base_success", r["curve"][0][1])  # the first curve point is the base policy
-            rec.update(_base(rec["methods"]))
+            _derive(rec)
             summary["tasks"][task] = rec
     for task in args.tasks:
         tcfg = dataclasses.replace(cfg, env=f"kinetix/{task}")
@@ -107,7 +137,7 @@ def main() -> None:
                                                "final_success_sampled_per_seed", "curve_sampled") if k in r}
                         for m, r in s["methods"].items()},
         }
-        summary["tasks"][task].update(_base(summary["tasks"][task]["methods"]))
+        _derive(summary["tasks"][task])
         compare.plot(s, out / f"{task.replace('/', '_')}.png", f"{task} ({args.preset})")
         summary["wall_s"] = time.time() - t0
         checkpoint.write_json(out / "summary.json", summary)
