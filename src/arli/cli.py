@@ -176,12 +176,14 @@ class DemoTask:
     methods: tuple[str, ...]
     env_steps: int
     eval_every: int
+    overrides: tuple[str, ...] = ()
 
 
 DEMO_TASKS = {
     # The shipped swimmer policy keeps 0.4 success at d = 4 only with RTC (0 without), so the demo
-    # compares the RTC variants: DSRL's stale s_{t-d} against ARLI's full state.
-    "kinetix": DemoTask("cpu_kinetix", ("dsrl_rtc", "arli_rtc"), 4_000, 2_000),
+    # compares the RTC variants: DSRL's stale s_{t-d} against ARLI's full state. The env's action
+    # noise 0.1 (RTC's benchmark) makes the level's episodes differ, so success is a rate per seed.
+    "kinetix": DemoTask("cpu_kinetix", ("dsrl_rtc", "arli_rtc"), 4_000, 2_000, ("--env-action-noise", "0.1")),
     "toy": DemoTask("cpu_toy", ("dsrl", "arli"), 20_000, 4_000),
 }
 
@@ -191,7 +193,8 @@ class Demo:
     """The embedded default: ARLI vs async DSRL, both with RTC, on kinetix/l/mjc_swimmer (or the toy task)."""
 
     task: Literal["kinetix", "toy"] = "kinetix"
-    """`kinetix`: the shipped mjc_swimmer base policy, preset cpu_kinetix, with RTC; `toy`: preset cpu_toy."""
+    """`kinetix`: the shipped mjc_swimmer base policy, preset cpu_kinetix, with RTC and the env's
+    action noise 0.1; `toy`: preset cpu_toy."""
     out_dir: str | None = None
     """Where runs, summary.json and summary.png go (default runs/demo/<task>)."""
     env_steps: int | None = None
@@ -211,7 +214,7 @@ def _demo(a: Demo) -> None:
     print(f"arli demo: finetuning the shipped {cfg.env} base policy at d={cfg.timing.d}, d_rl={cfg.timing.d_rl} "
           f"with {' and '.join(task.methods)}, {len(seeds)} seeds, {steps} env steps each (preset {task.preset})")
     _compare(["--preset", task.preset, "--methods", *task.methods, "--out-dir", out, "--env-steps", str(steps),
-              "--eval-every", str(task.eval_every), "--seeds", *map(str, seeds)])
+              "--eval-every", str(task.eval_every), "--seeds", *map(str, seeds), *task.overrides])
 
 
 @dataclasses.dataclass(frozen=True)
