@@ -1,8 +1,13 @@
-"""Shared test fixtures: tiny deterministic environments and policies."""
+"""Shared test fixtures: tiny deterministic environments and policies; one JAX compilation cache
+per test session, shared by the xdist workers, so that a program compiled by one test is reused by
+the others (every test still traces and runs its programs)."""
 
 from __future__ import annotations
 
 import dataclasses
+import os
+import shutil
+import tempfile
 
 import jax
 import jax.numpy as jnp
@@ -10,6 +15,21 @@ import pytest
 from flax import nnx, struct
 
 from arli.policies import flow
+
+_CACHE_ENV = "ARLI_TEST_COMPILATION_CACHE"
+
+
+def pytest_configure(config):
+    if _CACHE_ENV not in os.environ:  # the controller (or a plain run) makes it; xdist workers inherit it
+        os.environ[_CACHE_ENV] = tempfile.mkdtemp(prefix="arli-test-jax-cache-")
+        config._arli_cache_owner = True
+    jax.config.update("jax_compilation_cache_dir", os.environ[_CACHE_ENV])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+
+
+def pytest_unconfigure(config):
+    if getattr(config, "_arli_cache_owner", False):
+        shutil.rmtree(os.environ.pop(_CACHE_ENV), ignore_errors=True)
 
 
 @struct.dataclass

@@ -53,7 +53,7 @@ def test_bad_input_gives_one_clear_error(tmp_path, args, fragment):
     assert "Traceback" not in proc.stderr
 
 
-def test_compare_runs_methods_in_processes_and_on_ray(tmp_path):
+def test_compare_runs_methods_in_processes_and_on_ray(tmp_path, monkeypatch):
     import dataclasses
 
     from arli import presets
@@ -61,6 +61,8 @@ def test_compare_runs_methods_in_processes_and_on_ray(tmp_path):
 
     cfg = dataclasses.replace(presets.get_preset("debug_toy"), env_steps=200)
     local = compare.run_methods(cfg, ["dsrl", "arli"], tmp_path / "local", workers=2)
+    # Ray starts its workers at niceness 15; beside a busy test worker they would hardly run
+    monkeypatch.setenv("RAY_worker_niceness", "0")
     ray = compare.run_methods(cfg, ["arli"], tmp_path / "ray", ray_address="local")
     # same seeds, same CPU program: the same result wherever it ran
     assert local["arli"]["curve"] == ray["arli"]["curve"]
