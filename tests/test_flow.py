@@ -173,6 +173,27 @@ def test_train_bc_same_seed_same_params():
     assert any(not np.array_equal(x, y) for x, y in zip(_params(a), _params(c)))
 
 
+def test_bc_loss_leaves_padded_chunk_positions_out():
+    """Positions marked invalid (past an episode's end) are no regression target: the loss is the
+    mean squared error over the valid positions only, whatever the padding asks for there."""
+    obs, chunks = _linear_data(8)
+    mask = np.ones(chunks.shape[:2], bool)
+    mask[::2, 2:] = False  # every other chunk runs past its episode's end after position 1
+    pol, key = _policy(), jax.random.PRNGKey(3)
+    key_w, key_tau = jax.random.split(key)
+    w = jax.random.normal(key_w, chunks.shape)
+    tau = jax.random.uniform(key_tau, chunks.shape[:1])
+    x = (1 - tau[:, None, None]) * w + tau[:, None, None] * chunks
+    err = np.mean((np.asarray(pol.velocity(pol.encode(jnp.asarray(obs)), x, tau)) - (chunks - np.asarray(w))) ** 2, -1)
+    got = flow.bc_loss(pol, jnp.asarray(obs), jnp.asarray(chunks), key, jnp.asarray(mask))
+    np.testing.assert_allclose(float(got), err[mask].mean(), rtol=1e-5)
+    np.testing.assert_allclose(float(flow.bc_loss(pol, jnp.asarray(obs), jnp.asarray(chunks), key)), err.mean(), rtol=1e-5)
+    _, losses = flow.train_bc(CFG, obs, chunks, mask=mask, seed=0, epochs=1, batch_size=8, progress=False)
+    assert np.isfinite(losses[0])
+    with pytest.raises(ValueError, match=r"mask has shape \(8, 3\)"):
+        flow.train_bc(CFG, obs, chunks, mask=mask[:, :3], seed=0, epochs=1, progress=False)
+
+
 def test_train_bc_shape_errors():
     obs, chunks = _linear_data(16)
     with pytest.raises(ValueError, match=r"chunks has shape \(16, 6, 2\) but FlowPolicyConfig.H=4"):

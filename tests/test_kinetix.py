@@ -232,22 +232,6 @@ def test_chunks_hand_example(pad, successful_only, want):
         assert ep[(0, 0)] != ep[(3, 0)]
 
 
-@pytest.mark.parametrize("pad", [True, False])
-def test_chunks_agree_with_shared_chunk_dataset(pad):
-    from arli.pretrain.chunks import chunk_dataset
-
-    rng = np.random.default_rng(1)
-    T, N, H = 40, 5, 4
-    done = rng.random((T, N)) < 0.15
-    traj = {"obs": np.stack(np.meshgrid(np.arange(T), np.arange(N), indexing="ij"), -1).astype(np.float32),
-            "actions": rng.normal(size=(T, N, 2)).astype(np.float32), "done": done, "success": done}
-    hold = np.array([7.0, 7.0], np.float32)
-    mine = demos.build_dataset(traj, H, hold, pad=pad, successful_only=False)
-    X, Y = chunk_dataset(traj["obs"], traj["actions"], done, H, pad=hold if pad else None)
-    key = lambda obs, act: sorted((tuple(o), a.tobytes()) for o, a in zip(obs, act))
-    assert key(mine["obs"], mine["actions"]) == key(X, Y)
-
-
 def test_collect_demos_labels_are_expert_actions(tmp_path):
     env = ToyEnv(fall_steps=6)
     from flax import nnx

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from arli.envs.toy import ToyEnv, ToyState, _reflect
-from arli.pretrain.chunks import chunk_dataset
+from arli.pretrain.demos import build_dataset
 
 
 def test_landing_ends_episode_with_success_inside_radius():
@@ -42,15 +42,16 @@ def test_expert_catches_without_latency():
     assert dones.sum() == 128 and success > 0.85
 
 
-def test_chunk_dataset_windows_and_padding():
+def test_toy_demonstrations_are_cut_by_the_shared_chunker():
     T, N, H = 6, 1, 3
     actions = np.arange(T, dtype=np.float32).reshape(T, N, 1)
-    obs = actions.copy()
     dones = np.zeros((T, N), bool)
     dones[3] = True  # episode 1: steps 0..3, episode 2: steps 4..5 (unfinished)
-    X, Y = chunk_dataset(obs, actions, dones, H, pad=np.array([-1.0], np.float32))
-    chunks = {float(x[0]): y[:, 0].tolist() for x, y in zip(X, Y)}
-    assert chunks[0.0] == [0, 1, 2] and chunks[2.0] == [2, 3, -1] and chunks[3.0] == [3, -1, -1]
+    traj = {"obs": actions.copy(), "actions": actions, "done": dones, "success": dones}
+    data = build_dataset(traj, H, np.array([-1.0], np.float32), pad=True, successful_only=False)
+    chunks = {float(x[0]): (y[:, 0].tolist(), m.tolist()) for x, y, m in zip(data["obs"], data["actions"], data["mask"])}
+    assert chunks[0.0] == ([0, 1, 2], [True] * 3) and chunks[2.0] == ([2, 3, -1], [True, True, False])
+    assert chunks[3.0] == ([3, -1, -1], [True, False, False])
     assert 4.0 not in chunks  # the rollout ends before episode 2 does: its windows are unknown
-    X, Y = chunk_dataset(obs, actions, dones, H, pad=None)
-    assert sorted(float(x[0]) for x in X) == [0.0, 1.0]
+    data = build_dataset(traj, H, np.array([-1.0], np.float32), pad=False, successful_only=False)
+    assert sorted(float(x[0]) for x in data["obs"]) == [0.0, 1.0]

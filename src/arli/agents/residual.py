@@ -20,11 +20,15 @@ MAX_RESIDUAL_B_W = 0.1
 # Appendix Table "Hyperparameters used for Residual RL" (tab:residual_hyperparameters): batch 256,
 # actor lr 1e-6, critic lr 1e-4, tau 0.005, 4 gradient steps per update, b_w 0.1, 10 critics,
 # clipped Q-learning False; the last actor layer starts at zero (DESIGN §6). Gamma 0.99 (per env
-# step) belongs to the rollout. The table gives no temperature lr: the DSRL default 3e-4 is kept.
+# step) belongs to the rollout. The actor is trained as ResFiT trains its residual policy: a
+# deterministic TD3-style actor with fixed Gaussian exploration noise of std 0.05 (and the same
+# target-smoothing noise), no entropy term. SAC's learned temperature cannot work here: its default
+# target entropy -A/2 lies above the largest entropy A ln(2 b_w) of any distribution on
+# [-0.1, 0.1]^A (-9.66 for A = 6), so log(alpha) would rise on every update without bound.
 PAPER_KINETIX_RESIDUAL_SAC = SACConfig(
     hidden=256, depth=3, num_critics=10, critic_reduction="mean", entropy_backup=False,
     actor_lr=1e-6, critic_lr=1e-4, tau=0.005, b_w=0.1, actor_zero_last=True,
-    batch_size=256, utd=4, critic_scores="executed",
+    batch_size=256, utd=4, critic_scores="executed", actor="deterministic", explore_std=0.05, noise_clip=0.1,
 )
 PAPER_ALOHA_RESIDUAL_SAC = dataclasses.replace(PAPER_KINETIX_RESIDUAL_SAC, hidden=128)
 

@@ -1,5 +1,11 @@
 """SAC core over pytrees: squashed-Gaussian actor, critic ensemble, learned temperature.
 
+`SACConfig.actor="deterministic"` turns the same agent into the TD3-style actor that ResFiT trains
+its residual policy with (DESIGN.md section 6): `a = b_w tanh(mean)`, exploration by fixed Gaussian
+noise of std `explore_std` (clipped at `noise_clip`, the action kept inside `[-b_w, b_w]`), the same
+smoothing noise on the critic target's next action, actor loss `-mean_E Q(s, a)`, and no entropy
+term or temperature (a bounded residual has no reachable entropy target).
+
 DESIGN.md section 5 (the `dsrl_pi0` reference defaults) and section 9 (paper tables). The agent is
 an immutable pytree (`SACAgent`); `update(agent, batch, key) -> (agent, metrics)` is one pure,
 jitted gradient step (critic, then actor against the new critic, then temperature, then Polyak
@@ -73,6 +79,14 @@ class SACConfig:
     critic_scores: Literal["action", "executed"] = "action"
     """What the critic scores: Q(obs, action), or for residual RL (DESIGN section 6) the executed
     action: Q(s, a_base + a_res) where obs = (s, a_base) ends with the base action."""
+    actor: Literal["gaussian", "deterministic"] = "gaussian"
+    """`gaussian`: SAC's squashed Gaussian with a learned temperature. `deterministic`: the
+    TD3-style actor of ResFiT's residual policy (fixed exploration noise, no entropy term)."""
+    explore_std: float = 0.05
+    """Deterministic actor: std of the Gaussian exploration and target-smoothing noise, in action
+    units (ResFiT: 0.05)."""
+    noise_clip: float = 0.1
+    """Deterministic actor: each noise coordinate is clipped to [-noise_clip, noise_clip]."""
 
     def __post_init__(self) -> None:
         def need(ok: bool, msg: str) -> None:
@@ -101,10 +115,26 @@ class SACConfig:
         need(self.batch_size >= 1, f"batch_size must be >= 1, got {self.batch_size}")
         need(self.utd >= 1, f"utd must be >= 1, got {self.utd}")
         need(self.critic_scores in ("action", "executed"), f"critic_scores must be 'action' or 'executed', got {self.critic_scores!r}")
+        need(self.actor in ("gaussian", "deterministic"), f"actor must be 'gaussian' or 'deterministic', got {self.actor!r}")
+        need(self.explore_std >= 0 and self.noise_clip >= 0,
+             f"explore_std and noise_clip must be >= 0, got {self.explore_std}, {self.noise_clip}")
 
     def resolved_target_entropy(self, act_dim: int) -> float:
         """Target entropy: the configured value, else -act_dim/2 (paper tables: -d/2)."""
         return float(self.target_entropy) if self.target_entropy is not None else -act_dim / 2.0
+
+    def check_target_entropy(self, act_dim: int) -> None:
+        """A Gaussian actor's target entropy must be reachable on `[-b_w, b_w]^act_dim`, whose
+        largest entropy is `act_dim ln(2 b_w)`; above it the temperature grows without bound."""
+        if self.actor != "gaussian":
+            return
+        target, bound = self.resolved_target_entropy(act_dim), act_dim * math.log(2.0 * self.b_w)
+        if target >= bound:
+            raise ValueError(
+                f"SACConfig: target entropy {target:.2f} is out of reach for actions in [-{self.b_w}, {self.b_w}]^{act_dim} "
+                f"(no distribution there has entropy above {act_dim} ln(2 b_w) = {bound:.2f}), so the temperature would "
+                f"grow without bound; set target_entropy below {bound:.2f}, or actor='deterministic' (residual RL)"
+            )
 
 
 class Actor(nnx.Module):
@@ -193,6 +223,7 @@ def _init_networks(key: jax.Array, arch: SACConfig, obs_dim: int, act_dim: int) 
 
 def create(key: jax.Array, config: SACConfig, obs_dim: int, act_dim: int) -> SACAgent:
     """Build a fresh agent: actor, critic ensemble, target = copy, log_alpha = log(init_temp)."""
+    config.check_target_entropy(act_dim)
     arch = SACConfig(**{f: getattr(config, f) for f in _ARCH_FIELDS})
     actor, critic, target_critic, actor_opt_state, critic_opt_state = _init_networks(
         key, arch, obs_dim, act_dim
@@ -229,9 +260,17 @@ def _dist(config: SACConfig, actor: Actor, obs: jax.Array) -> tuple[jax.Array, j
 def sample_with_log_prob(
     config: SACConfig, actor: Actor, obs: jax.Array, key: jax.Array
 ) -> tuple[jax.Array, jax.Array]:
-    """Reparametrised sample a = b_w tanh(mean + std eps) and its log-prob: ([b, a], [b])."""
+    """Reparametrised sample a = b_w tanh(mean + std eps) and its log-prob: ([b, a], [b]).
+
+    Deterministic actor: a = clip(b_w tanh(mean) + clip(explore_std eps, +-noise_clip), +-b_w)
+    and a log-prob of 0 (it has no density; nothing uses it)."""
     mean, log_std = _dist(config, actor, obs)
-    u = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape, mean.dtype)
+    eps = jax.random.normal(key, mean.shape, mean.dtype)
+    if config.actor == "deterministic":
+        noise = jnp.clip(config.explore_std * eps, -config.noise_clip, config.noise_clip)
+        a = jnp.clip(config.b_w * jnp.tanh(mean) + noise, -config.b_w, config.b_w)
+        return a, jnp.zeros(mean.shape[:-1], mean.dtype)
+    u = mean + jnp.exp(log_std) * eps
     return config.b_w * jnp.tanh(u), squashed_log_prob(u, mean, log_std, config.b_w)
 
 
@@ -280,7 +319,12 @@ def critic_loss(critic: CriticEnsemble, batch: Batch, target_q: jax.Array) -> tu
 def actor_loss(
     config: SACConfig, actor: Actor, critic: CriticEnsemble, obs: jax.Array, alpha: jax.Array, key: jax.Array
 ) -> tuple[jax.Array, jax.Array]:
-    """E[alpha log pi(a|s) - mean_E Q_i(s, a)], a ~ pi; returns (loss, log_prob [b])."""
+    """E[alpha log pi(a|s) - mean_E Q_i(s, a)], a ~ pi; returns (loss, log_prob [b]).
+    Deterministic actor: -mean_E Q_i(s, b_w tanh(mean(s)))."""
+    if config.actor == "deterministic":
+        mean, _ = _dist(config, actor, obs)
+        q = critic(obs, config.b_w * jnp.tanh(mean)).mean(axis=0)
+        return -jnp.mean(q), jnp.zeros_like(q)
     actions, log_prob = sample_with_log_prob(config, actor, obs, key)
     q = critic(obs, actions).mean(axis=0)  # [b]
     return jnp.mean(alpha * log_prob - q), log_prob
@@ -325,11 +369,14 @@ def update(agent: SACAgent, batch: Batch, key: jax.Array) -> tuple[SACAgent, dic
     a_updates, actor_opt_state = actor_tx.update(a_grads, agent.actor_opt_state, actor_params)
     actor = nnx.merge(actor_def, optax.apply_updates(actor_params, a_updates))
 
-    # Temperature.
-    target_entropy = config.resolved_target_entropy(agent.act_dim)
-    t_loss, t_grad = jax.value_and_grad(temperature_loss)(agent.log_alpha, log_prob, target_entropy)
-    t_updates, temp_opt_state = temp_tx.update(t_grad, agent.temp_opt_state, agent.log_alpha)
-    log_alpha = optax.apply_updates(agent.log_alpha, t_updates)
+    # Temperature (the deterministic actor has none: alpha stays at its initial value, unused).
+    if config.actor == "gaussian":
+        target_entropy = config.resolved_target_entropy(agent.act_dim)
+        t_loss, t_grad = jax.value_and_grad(temperature_loss)(agent.log_alpha, log_prob, target_entropy)
+        t_updates, temp_opt_state = temp_tx.update(t_grad, agent.temp_opt_state, agent.log_alpha)
+        log_alpha = optax.apply_updates(agent.log_alpha, t_updates)
+    else:
+        t_loss, temp_opt_state, log_alpha = jnp.float32(0.0), agent.temp_opt_state, agent.log_alpha
 
     # Polyak target.
     target_def, target_params = nnx.split(agent.target_critic)

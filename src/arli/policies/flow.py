@@ -144,17 +144,28 @@ def sample(
     return denoise(policy, policy.encode(obs), w, guidance)
 
 
-def bc_loss(policy: FlowPolicy, obs: jax.Array, chunk: jax.Array, key: jax.Array) -> jax.Array:
-    """Flow-matching loss `E|v(x_tau, tau) - (A - w)|^2`, obs `[B, O]`, chunk `[B, H, A]` (§3)."""
+def bc_loss(
+    policy: FlowPolicy, obs: jax.Array, chunk: jax.Array, key: jax.Array, mask: jax.Array | None = None
+) -> jax.Array:
+    """Flow-matching loss `E|v(x_tau, tau) - (A - w)|^2`, obs `[B, O]`, chunk `[B, H, A]` (§3).
+
+    `mask [B, H]` (False where a chunk runs past its episode's end, `arli.pretrain.demos`) drops
+    those positions from the loss: the mean runs over the valid positions only, so padding never
+    becomes a regression target.
+    """
     key_w, key_tau = jax.random.split(key)
     w = jax.random.normal(key_w, chunk.shape, chunk.dtype)  # [B, H, A]
     tau = jax.random.uniform(key_tau, chunk.shape[:1], chunk.dtype)  # [B]
     x = (1.0 - tau[:, None, None]) * w + tau[:, None, None] * chunk
     v = policy.velocity(policy.encode(obs), x, tau)
-    return jnp.mean((v - (chunk - w)) ** 2)
+    err = jnp.mean((v - (chunk - w)) ** 2, axis=-1)  # [B, H]
+    if mask is None:
+        return jnp.mean(err)
+    m = jnp.asarray(mask, err.dtype)
+    return jnp.sum(err * m) / jnp.maximum(jnp.sum(m), 1.0)
 
 
-def _check_data(config: FlowPolicyConfig, obs: np.ndarray, chunks: np.ndarray) -> None:
+def _check_data(config: FlowPolicyConfig, obs: np.ndarray, chunks: np.ndarray, mask: np.ndarray) -> None:
     c = config
     if obs.ndim != 2 or obs.shape[1] != c.obs_dim:
         raise ValueError(
@@ -171,10 +182,12 @@ def _check_data(config: FlowPolicyConfig, obs: np.ndarray, chunks: np.ndarray) -
         raise ValueError(
             f"obs has {obs.shape[0]} rows and chunks {chunks.shape[0]}; need the same N >= 1."
         )
+    if mask.shape != chunks.shape[:2]:
+        raise ValueError(f"mask has shape {mask.shape}; pass it as [N, H] = {chunks.shape[:2]} like the chunks.")
 
 
 @functools.partial(jax.jit, static_argnames=("graphdef", "lr", "bs"))
-def _bc_epoch(graphdef, params, opt_state, obs, chunks, shuffle_rng, loss_rng, epoch, *, lr, bs):
+def _bc_epoch(graphdef, params, opt_state, obs, chunks, mask, shuffle_rng, loss_rng, epoch, *, lr, bs):
     """One shuffled epoch of Adam steps in a scan; module-level so equal setups share a compile."""
     tx = optax.adam(lr)
     n = obs.shape[0]
@@ -185,7 +198,7 @@ def _bc_epoch(graphdef, params, opt_state, obs, chunks, shuffle_rng, loss_rng, e
         params, opt_state = carry
         idx, step = inp  # [bs], []
         key = jax.random.fold_in(loss_rng, epoch * nb + step)
-        loss_fn = lambda p: bc_loss(nnx.merge(graphdef, p), obs[idx], chunks[idx], key)
+        loss_fn = lambda p: bc_loss(nnx.merge(graphdef, p), obs[idx], chunks[idx], key, mask[idx])
         loss, grads = jax.value_and_grad(loss_fn)(params)
         updates, opt_state = tx.update(grads, opt_state, params)
         return (optax.apply_updates(params, updates), opt_state), loss
@@ -201,15 +214,21 @@ def train_bc(
     obs,
     chunks,
     *,
+    mask=None,
     seed: int,
     epochs: int,
     batch_size: int = 256,
     lr: float = 3e-4,
     progress: bool = True,
 ) -> tuple[FlowPolicy, list[float]]:
-    """BC by flow matching with Adam (DESIGN.md §3); returns (policy, per-epoch mean losses)."""
+    """BC by flow matching with Adam (DESIGN.md §3); returns (policy, per-epoch mean losses).
+
+    `mask [N, H]` marks the chunk positions that hold real actions (None: all); the others are left
+    out of the loss (`bc_loss`).
+    """
     obs, chunks = np.asarray(obs, np.float32), np.asarray(chunks, np.float32)
-    _check_data(config, obs, chunks)
+    mask = np.ones(chunks.shape[:2], bool) if mask is None else np.asarray(mask, bool)
+    _check_data(config, obs, chunks, mask)
     if epochs < 0 or batch_size < 1:
         raise ValueError(
             f"train_bc: need epochs >= 0 and batch_size >= 1, got {epochs}, {batch_size}."
@@ -221,14 +240,14 @@ def train_bc(
     policy = FlowPolicy(config, rngs=nnx.Rngs(params=init_key))
     graphdef, params = nnx.split(policy)
     opt_state = optax.adam(lr).init(params)
-    obs_d, chunks_d = jnp.asarray(obs), jnp.asarray(chunks)
+    obs_d, chunks_d, mask_d = jnp.asarray(obs), jnp.asarray(chunks), jnp.asarray(mask)
 
     history: list[float] = []
     with Progress(disable=not progress, transient=False) as bar:
         task = bar.add_task("train/bc", total=epochs)
         for epoch in range(epochs):
             params, opt_state, loss = _bc_epoch(
-                graphdef, params, opt_state, obs_d, chunks_d, shuffle_rng, loss_rng, epoch,
+                graphdef, params, opt_state, obs_d, chunks_d, mask_d, shuffle_rng, loss_rng, epoch,
                 lr=lr, bs=bs,
             )
             history.append(float(loss))

@@ -1,4 +1,7 @@
-"""Expert demonstrations -> a behaviour-cloning dataset of (observation, action chunk) pairs.
+"""Demonstrations -> a behaviour-cloning dataset of (observation, action chunk) pairs.
+
+The one chunker of the project: Kinetix expert demonstrations (below) and the toy task's scripted
+ones (`arli.pretrain.toy`) are cut by `build_dataset`.
 
 The RTC Kinetix pipeline (DESIGN.md section 3): roll the RL expert's deterministic (mean) action in
 many vmapped envs with Gaussian action noise 0.1 in the env (`KinetixConfig(action_noise=0.1)`),
@@ -7,12 +10,13 @@ expert chose at t..t+H-1 in the same episode.
 
 Episode ends (`DemoConfig.pad`):
 - `pad=True` (default): every step of an episode starts a chunk; positions past the episode's last
-  step hold `env.hold_action` (zeros for Kinetix) and are marked False in `mask`. States right
-  before goal contact stay in the dataset.
+  step hold `env.hold_action` (zeros for Kinetix) and are marked False in `mask`, which BC uses to
+  leave them out of its loss (`arli.policies.flow.bc_loss`). States right before goal contact stay
+  in the dataset and are trained on their real actions only.
 - `pad=False`: windows that cross an episode end are dropped (`mask` is all True).
 Windows that run past the end of the rollout while their episode is still going are always
 dropped; with `successful_only=True` only episodes that ended in success within the rollout are
-kept (an unfinished episode has no outcome yet). Same conventions as `arli.pretrain.chunks`.
+kept (an unfinished episode has no outcome yet).
 
     python -m arli.pretrain.demos --expert runs/experts/mjc_swimmer.msgpack --out runs/demos/mjc_swimmer.npz
 """

@@ -219,13 +219,14 @@ def pretrain(cfg: PretrainConfig) -> Path:
             obs_dim=data["obs"].shape[1], action_dim=data["actions"].shape[2], H=data["actions"].shape[1],
             hidden=cfg.bc_hidden, depth=cfg.bc_depth, num_steps=cfg.num_steps,
         )
-        policy, losses = flow.train_bc(fc, data["obs"], data["actions"], seed=cfg.seed, epochs=cfg.bc_epochs, lr=cfg.bc_lr,
-                                       batch_size=cfg.bc_batch_size)
+        policy, losses = flow.train_bc(fc, data["obs"], data["actions"], mask=data["mask"], seed=cfg.seed,
+                                       epochs=cfg.bc_epochs, lr=cfg.bc_lr, batch_size=cfg.bc_batch_size)
         meta = {
             "env": f"kinetix/{cfg.level}", "expert": {k: v for k, v in expert_meta.items() if k.startswith("eval/")},
             "expert_env_steps": expert_meta.get("env_steps"), "expert_init": expert_meta.get("init"), "demo_samples": int(data["obs"].shape[0]),
             "demo_expert_success": demo_stats.get("expert_success_rate"), "env_action_noise": cfg.env_action_noise,
-            "expert_obs_delay": cfg.expert_obs_delay, "expert_dense_scale": cfg.expert_dense_scale, "bc_epochs": cfg.bc_epochs, "bc_loss": [float(x) for x in losses], "seed": cfg.seed,
+            "expert_obs_delay": cfg.expert_obs_delay, "expert_dense_scale": cfg.expert_dense_scale, "bc_epochs": cfg.bc_epochs,
+            "bc_loss_mask": "positions past an episode's end are left out of the loss", "bc_loss": [float(x) for x in losses], "seed": cfg.seed,
             "obs_varying_features": demos_mod.varying_features(data["obs"]),
             "pipeline_wall_s": time.time() - t0,
         }

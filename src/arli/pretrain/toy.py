@@ -8,7 +8,7 @@ import numpy as np
 
 from arli.envs.toy import ToyEnv
 from arli.policies import flow
-from arli.pretrain.chunks import chunk_dataset
+from arli.pretrain.demos import build_dataset
 
 
 def toy_demonstrations(env: ToyEnv, seed: int, num_envs: int, episodes: int, noise: float = 0.3):
@@ -46,11 +46,13 @@ def train_toy_base(
     env = ToyEnv()
     obs, actions, dones, expert_success = toy_demonstrations(env, seed, num_envs, episodes)
     hold = np.zeros(env.action_dim, np.float32)
-    X, Y = chunk_dataset(obs, actions, dones, H, pad=hold)
+    data = build_dataset({"obs": obs, "actions": actions, "done": dones, "success": dones}, H, hold,
+                         pad=True, successful_only=False)
+    X, Y = data["obs"], data["actions"]
     cfg = flow.FlowPolicyConfig(
         obs_dim=env.obs_dim, action_dim=env.action_dim, H=H, hidden=hidden, depth=depth, context_dim=64, num_steps=5
     )
-    policy, history = flow.train_bc(cfg, X, Y, seed=seed, epochs=epochs, batch_size=256, lr=1e-3, progress=progress)
+    policy, history = flow.train_bc(cfg, X, Y, mask=data["mask"], seed=seed, epochs=epochs, batch_size=256, lr=1e-3, progress=progress)
     meta = {
         "env": "toy", "seed": seed, "demo_samples": int(X.shape[0]), "demo_expert_success": expert_success,
         "epochs": epochs, "bc_loss": [float(x) for x in history],
