@@ -59,7 +59,34 @@ def test_executed_actions_follow_the_schedule(timing):
         if j + 1 < len(outs) and schedule.rl_obs_step(timing, j + 1) < 30:
             np.testing.assert_array_equal(trans["next_obs"], outs[j + 1][0]["obs"])
             assert trans["rewards"] == -1.0 and trans["masks"] == 1.0
-            np.testing.assert_allclose(trans["discounts"], spec.gamma ** timing.cycle_length, rtol=1e-6)
+            steps = schedule.decision_step(timing, j + 1) - schedule.decision_step(timing, j)
+            np.testing.assert_allclose(trans["discounts"], spec.gamma ** steps, rtol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "timing", [Timing(8, 4, 4, 1), Timing(8, 4, 2, 1), Timing(8, 4, 2, 1, first_chunk="zero_latency"),
+               Timing(16, 8, 5, 5)],  # RTC needs async execution
+)
+def test_rtc_target_and_weights_follow_the_schedule(timing):
+    """The committed buffer a cycle hands to the next decision is RTC's target (weights: prefix x
+    validity), position by position as `arli.schedule.rtc_target` says, at an episode start and in
+    steady state."""
+    env = TraceEnv(max_steps=40, action_dim=2)
+    spec = sim.RolloutSpec(timing=timing, rl_state="full", noise=NoiseConfig("full"))
+    policy = identity_policy(env.obs_dim, env.action_dim, timing.H)
+    carry = sim.init_carry(env, spec, jax.random.PRNGKey(0))
+    cycle = jax.jit(lambda p, c, k: sim.run_cycle(env, spec, p, None, "warmup", c, k, auto_reset=False))
+    chunks = []
+    for j in range(6):
+        target = schedule.rtc_target(timing, j)
+        np.testing.assert_array_equal(np.asarray(carry.committed_valid), [x is not None for x in target],
+                                      err_msg=f"chunk {j}: which positions carry a target")
+        for i, src in enumerate(target):
+            if src is not None:
+                want = np.full(2, -5.0) if src.kind == "hold" else chunks[src.chunk][src.index]
+                np.testing.assert_array_equal(np.asarray(carry.committed[i]), want, err_msg=f"chunk {j} position {i}")
+        carry, trans, _, _ = cycle(policy, carry, jax.random.PRNGKey(10 + j))
+        chunks.append(np.asarray(trans["actions"]).reshape(timing.H, 2))
 
 
 def test_rl_state_variants_have_documented_sizes():

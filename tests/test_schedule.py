@@ -68,11 +68,20 @@ def test_episode_boundary_restarts_schedule():
 
 
 def test_zero_latency_first_chunk():
+    """RTC's Kinetix evaluation: a first chunk decided at s_0 plays e steps from position 0; chunk 1
+    is inferred from s_{e-d} as in steady state (not a first chunk played for e + d steps)."""
     t = Timing(H=8, e=4, d=2, d_rl=1, first_chunk="zero_latency")
-    assert S.table(t, 8) == [chunk(0, i) for i in range(4)] + [chunk(0, 4), chunk(0, 5), chunk(1, 2), chunk(1, 3)]
-    assert S.rl_obs_step(t, 0) == 0 and S.rl_obs_step(t, 1) == 5
+    assert S.table(t, 12) == ([chunk(0, i) for i in range(4)] + [chunk(1, i) for i in range(2, 6)]
+                              + [chunk(2, i) for i in range(2, 6)])
+    assert [S.backbone_obs_step(t, j) for j in range(3)] == [0, 2, 6]
+    assert [S.rl_obs_step(t, j) for j in range(3)] == [0, 3, 7]
+    assert [S.chunk_ready_step(t, j) for j in range(3)] == [0, 4, 8]
     assert S.intermediate_actions(t, 0) == []
+    assert [str(x) for x in S.intermediate_actions(t, 1)] == [chunk(0, 2), chunk(0, 3)]
     assert all(x is None for x in S.rtc_target(t, 0))
+    assert [str(x) for x in S.rtc_target(t, 1)] == [chunk(0, i) for i in range(2, 8)] + ["None", "None"]
+    # the first latent transition is e - d_rl steps long, every later one e
+    assert [S.decision_step(t, j + 1) - S.decision_step(t, j) for j in range(3)] == [3, 4, 4]
 
 
 def test_sync_mode_holds_every_cycle():

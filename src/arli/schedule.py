@@ -8,12 +8,14 @@ Absolute episode time. Chunk `A_j`'s inference starts at step `S_j` (the backbon
 
 The steps `S_j .. S_j+d-1` are the intermediate actions of cycle `j`: committed before `A_j` exists
 (the tail `A_{j-1}[e : e+d]` in steady-state async, the hold action at episode start and in sync).
-The simulator (`arli.rollout`) and the runtime use these functions (and `Timing.rl_offset`,
-`Timing.cycle_length`) rather than re-deriving the timing.
+The simulator (`arli.rollout`, through `cycle_plan` at trace time) and the runtime's host engine
+ask these functions every timing question rather than re-deriving the timing.
 
 Episode start: with `first_chunk="hold"` the first chunk is computed from `s_0` while the robot
-holds for `d` steps; with `"zero_latency"` the first chunk is computed instantly from `s_0` and
-played from position 0 (then `pi_rl` also sees `s_0`).
+holds for `d` steps. With `"zero_latency"` (RTC's Kinetix evaluation) a first chunk is computed
+instantly from `s_0` (`pi_rl` also sees `s_0`) and plays positions 0..e-1 at steps 0..e-1; chunk 1
+is inferred from `s_{e-d}` as in steady state and plays from step e, so for j >= 1
+`S_j = j e - d` and the schedule is the hold rule's shifted d steps earlier.
 """
 
 from __future__ import annotations
@@ -39,8 +41,14 @@ class Source:
 HOLD = Source("hold")
 
 
+def _zero_latency(timing: Timing) -> bool:
+    return timing.mode == "async" and timing.first_chunk == "zero_latency"
+
+
 def inference_start(timing: Timing, j: int) -> int:
     """S_j: the step whose observation the backbone encodes for chunk j."""
+    if _zero_latency(timing) and j > 0:
+        return j * timing.e - timing.d
     return j * timing.cycle_length
 
 
@@ -57,14 +65,14 @@ def backbone_obs_step(timing: Timing, j: int) -> int:
 
 def rl_obs_step(timing: Timing, j: int) -> int:
     """Which step's observation pi_rl receives for chunk j: s_{S_j + d - d_rl}."""
-    if j == 0 and timing.first_chunk == "zero_latency":
+    if j == 0 and _zero_latency(timing):
         return 0
     return inference_start(timing, j) + timing.rl_offset
 
 
 def chunk_ready_step(timing: Timing, j: int) -> int:
     """T_j: the first step at which chunk j is executed."""
-    if j == 0 and timing.first_chunk == "zero_latency":
+    if j == 0 and _zero_latency(timing):
         return 0
     return inference_start(timing, j) + timing.d
 
@@ -73,27 +81,27 @@ def source_at(timing: Timing, t: int) -> Source:
     """What plays at absolute step t of an episode."""
     if t < 0:
         raise ValueError(f"step must be >= 0, got {t}")
-    L, d = timing.cycle_length, timing.d
-    j, k = divmod(t, L)
     if timing.mode == "sync":
-        return HOLD if k < d else Source("chunk", j, k - d)
-    if k >= d:
-        return Source("chunk", j, k)
-    if j == 0:
-        return Source("chunk", 0, k) if timing.first_chunk == "zero_latency" else HOLD
-    return Source("chunk", j - 1, timing.e + k)
+        j, k = divmod(t, timing.cycle_length)
+        return HOLD if k < timing.d else Source("chunk", j, k - timing.d)
+    if t < chunk_ready_step(timing, 0):
+        return HOLD
+    j = 0  # the chunk that is playing: the last one ready at t (T_j <= t < T_{j+1})
+    while chunk_ready_step(timing, j + 1) <= t:
+        j += 1
+    return Source("chunk", j, t - chunk_step(timing, j, 0))
 
 
 def intermediate_steps(timing: Timing, j: int) -> range:
     """The steps whose actions are committed when chunk j's inference starts: [S_j, S_j + d)."""
+    if j == 0 and _zero_latency(timing):
+        return range(0)  # nothing is committed before a zero-latency first chunk
     s = inference_start(timing, j)
     return range(s, s + timing.d)
 
 
 def intermediate_actions(timing: Timing, j: int) -> list[Source]:
     """a_{S_j : S_j+d}: the committed actions that play while chunk j is computed."""
-    if j == 0 and timing.first_chunk == "zero_latency":
-        return []  # nothing is committed before a zero-latency first chunk
     return [source_at(timing, t) for t in intermediate_steps(timing, j)]
 
 
@@ -103,7 +111,7 @@ def rtc_target(timing: Timing, j: int) -> list[Source | None]:
     Position i's target is what was committed for step `chunk_step(j, i)` when inference started:
     the hold action at an episode start, else the not-yet-executed remainder of chunk j-1.
     """
-    if timing.mode == "sync" or (j == 0 and timing.first_chunk == "zero_latency"):
+    if timing.mode == "sync" or (j == 0 and _zero_latency(timing)):
         return [None] * timing.H
     out: list[Source | None] = []
     for i in range(timing.H):
@@ -118,8 +126,57 @@ def rtc_target(timing: Timing, j: int) -> list[Source | None]:
 
 def decision_step(timing: Timing, j: int) -> int:
     """The step at which decision j (pi_rl -> w_j) is taken; latent-MDP transition j spans
-    `[decision_step(j), decision_step(j+1))`, i.e. `cycle_length` environment steps."""
+    `[decision_step(j), decision_step(j+1))`: `cycle_length` environment steps, except a
+    zero-latency first chunk's `e - d_rl`."""
     return rl_obs_step(timing, j)
+
+
+@dataclasses.dataclass(frozen=True)
+class CyclePlan:
+    """Where every action of one decision cycle comes from, relative to the cycle (static).
+
+    A cycle starts at decision j and runs `len(kind)` steps (`active` marks the `steps` that belong
+    to it; the rest pad a shorter first cycle to the common length). Step k plays `chunk[index[k]]`
+    (kind 0: the chunk just decided), `committed[index[k]]` (kind 1: what was committed for steps
+    `S_j, S_j + 1, ...`) or `next_committed[index[k]]` (kind 2: past `S_{j+1}`, what is committed for
+    the next cycle). `next_target[i]` says what is committed for step `S_{j+1} + i` once chunk j is
+    decided: its position (>= 0), the hold action (-1) or nothing (-2). `prologue` are the
+    committed indices played before decision 0 of an episode; `next_backbone` is `S_{j+1}` minus
+    the decision step (where the next backbone observation lies in the cycle's observations).
+    """
+
+    kind: tuple[int, ...]
+    index: tuple[int, ...]
+    active: tuple[bool, ...]
+    steps: int
+    next_target: tuple[int, ...]
+    next_backbone: int
+    prologue: tuple[int, ...]
+
+
+def cycle_plan(timing: Timing, first: bool) -> CyclePlan:
+    """The plan of an episode's first cycle (`first`) or of any later one, from the functions above."""
+    j = 0 if first else 1
+    start, stop = decision_step(timing, j), decision_step(timing, j + 1)
+    s_j, s_next = inference_start(timing, j), inference_start(timing, j + 1)
+    L = timing.cycle_length
+    kind, index = [], []
+    for t in range(start, start + L):
+        src = source_at(timing, t)
+        if src.kind == "chunk" and src.chunk == j:
+            kind.append(0), index.append(src.index)
+        elif t < s_next:
+            kind.append(1), index.append(t - s_j)
+        else:
+            kind.append(2), index.append(t - s_next)
+    target = []
+    for src in rtc_target(timing, j + 1):
+        target.append(-2 if src is None else -1 if src.kind == "hold" else src.index)
+    if timing.mode == "sync":  # nothing carries over a synchronous hold: the next cycle holds first
+        target = [-1 if i < timing.d else -2 for i in range(timing.H)]
+    prologue = tuple(t - s_j for t in range(decision_step(timing, 0))) if first else ()
+    return CyclePlan(tuple(kind), tuple(index), tuple(start + k < stop for k in range(L)), stop - start,
+                     tuple(target), s_next - start, prologue)
 
 
 def table(timing: Timing, num_steps: int) -> list[str]:

@@ -22,7 +22,7 @@ import numpy as np
 from flax import struct
 
 from arli import checkpoint, presets
-from arli.agents import sac
+from arli.agents import dsrl, sac
 from arli.config import ConfigError
 from arli.data import replay
 from arli.envs import registry
@@ -159,6 +159,22 @@ def _block_fns(env: Env, spec: sim.RolloutSpec, num_updates: int, eval_episodes:
     return warm_j, train_j, eval_j
 
 
+def start_mode(spec: sim.RolloutSpec) -> sim.ActMode:
+    """How the base policy acts in the data a run starts from, which is how its base success is
+    measured: DSRL/ARLI warm up with `dsrl.sample_warmup_noise` (N(0, sigma^2), clipped into
+    pi_rl's support); residual RL starts from the base policy's N(0, I) noise with a zero edit."""
+    return "base" if spec.residual else "warmup"
+
+
+def start_noise_description(cfg: presets.FinetuneConfig) -> str:
+    """The noise distribution of `start_mode`, in words (recorded beside the base success)."""
+    if get_method(cfg.method).residual:
+        return f"{cfg.noise.kind} N(0, I), zero residual"
+    n, b_w = cfg.noise, sac_config(cfg).b_w
+    clip = f", clipped to +-{n.warmup_clip}" if n.warmup_clip is not None else ""
+    return f"{n.kind} N(0, {n.warmup_sigma:g}^2){clip}, clipped to +-{dsrl.SUPPORT_MARGIN} b_w = +-{dsrl.SUPPORT_MARGIN * b_w:g}"
+
+
 def batch_groups(cfg: presets.FinetuneConfig, methods) -> list[list[str]]:
     """`methods` grouped so that each group can run as one compiled program: their rollouts and
     agents have equal shapes and differ at most in RTC guidance (e.g. dsrl with dsrl_rtc, arli with
@@ -293,11 +309,12 @@ def finetune_batch(cfgs, run_dirs, resume: bool = False, progress: bool = True) 
         done_iters = 0
         warm_cycles = math.ceil(cfg.warmup_transitions / (cfg.num_envs * spec.transitions_per_cycle))
         ts = warm_j(policy, ts, rtc_scale, warm_cycles)
-        base = np.asarray(eval_j(policy, ts.agent, eval_key(0), rtc_scale, "base"))
+        base = np.asarray(eval_j(policy, ts.agent, eval_key(0), rtc_scale, start_mode(spec)))
+        normal = np.asarray(eval_j(policy, ts.agent, eval_key(0), rtc_scale, "base"))
         for r in runs:
             b = base[r.rows].tolist()
-            first = {"eval/success": b, "eval/base_success": b} | ({"eval/success_sampled": b} if cfg.eval_sampled else {})
-            r.history = [_record(0, r.take(ts), first)]
+            first = {"eval/success": b, "eval/base_success": b, "eval/base_success_normal": normal[r.rows].tolist()}
+            r.history = [_record(0, r.take(ts), first | ({"eval/success_sampled": b} if cfg.eval_sampled else {}))]
     for r in runs:
         checkpoint.write_jsonl(r.metrics, r.history)
 
@@ -351,6 +368,8 @@ def _summary(run: _Run, batch: list[str], digest: str, wall_s: float) -> dict:
         "env_steps": int(h[-1]["env_steps_mean"]),
         "final_success": h[-1]["eval/success"],
         "base_success": h[0]["eval/base_success"],
+        "base_noise": start_noise_description(run.cfg),
+        **({"base_success_normal": h[0]["eval/base_success_normal"]} if "eval/base_success_normal" in h[0] else {}),
         "base_policy_sha256": digest,
         "train_success": h[-1]["train/cumulative_episode_success"],
         "curve": _curve(h, "eval/success"),
@@ -413,7 +432,7 @@ def evaluate_run(run_dir: str | Path, episodes: int) -> dict:
     keys = jax.vmap(lambda s: jax.random.fold_in(jax.random.PRNGKey(s), 12345))(seeds)
     trained = np.asarray(eval_j(policy, ts.agent, keys, rtc_scale, "mean"))
     sampled = np.asarray(eval_j(policy, ts.agent, keys, rtc_scale, "policy"))
-    base = np.asarray(eval_j(policy, ts.agent, keys, rtc_scale, "base"))
+    base = np.asarray(eval_j(policy, ts.agent, keys, rtc_scale, start_mode(spec)))
     return {
         "run_dir": str(run_dir), "method": cfg.method, "iteration": meta["iteration"], "episodes": episodes,
         "env_steps": np.asarray(ts.env_steps).tolist(), "eval/success": trained.tolist(),

@@ -29,8 +29,12 @@ def stderr(x) -> float:
     return train._stderr(x)
 
 
-def base_success_by_delay(cfg: presets.FinetuneConfig, delays, num_episodes: int, seed: int = 0) -> dict:
-    """The base policy's success at each d (asynchronous naive, RTC, and synchronous execution)."""
+def base_success_by_delay(cfg: presets.FinetuneConfig, delays, num_episodes: int, seed: int = 0,
+                          act_mode: sim.ActMode = "warmup") -> dict:
+    """The base policy's success at each d (asynchronous naive, RTC, and synchronous execution),
+    under the config's env action noise, noise parametrisation and first-chunk rule. `act_mode`
+    "warmup" (default) draws the noise as a finetuning run's warm-up does (`train.start_mode`, the
+    conditions finetuning starts from); "base" draws plain N(0, I)."""
     env = registry.make_env(cfg.env, cfg.env_action_noise)
     policy, _ = train.load_base_policy(cfg, env)
     out: dict[str, dict[str, float]] = {}
@@ -40,7 +44,7 @@ def base_success_by_delay(cfg: presets.FinetuneConfig, delays, num_episodes: int
         for name, mode, rtc in [("async", "async", None), ("rtc", "async", cfg.rtc), ("sync", "sync", None)]:
             timing = dataclasses.replace(cfg.timing, d=d, d_rl=d_rl, mode=mode)
             spec = sim.RolloutSpec(timing=timing, rl_state="naive", rtc=rtc, noise=cfg.noise, b_w=cfg.sac.b_w)
-            f = jax.jit(lambda p, k, spec=spec: sim.evaluate(env, spec, p, None, "base", k, num_episodes))
+            f = jax.jit(lambda p, k, spec=spec: sim.evaluate(env, spec, p, None, act_mode, k, num_episodes))
             row[name] = float(f(policy, jax.random.fold_in(jax.random.PRNGKey(seed), d)))
         out[str(d)] = row
     return out

@@ -3,15 +3,19 @@
 One decision cycle per latent-MDP step, for one environment (callers vmap over environments and
 seeds). A cycle starts at a decision point `S_j + d - d_rl`:
 
-    1. at an episode start, a prologue plays the hold action for `d - d_rl` steps from `s_0`
-       (the first chunk is being computed from `s_0`); with `first_chunk="zero_latency"` the
-       first chunk is decided at `s_0` instead and the prologue plays its own first positions;
+    1. at an episode start, a prologue plays what is committed before the first decision (the
+       hold action for `d - d_rl` steps while the first chunk is computed from `s_0`; nothing with
+       `first_chunk="zero_latency"`, whose first chunk is decided at `s_0`);
     2. `pi_rl` sees `s_rl = (s_{S_j}, a_{S_j : S_j+d}, s_{S_j+d-d_rl})` (or an ablation of it) and
-       chooses `w`; the frozen base policy denoises `encode(s_{S_j})` from `w`, RTC-guided towards
+       chooses `w`; the frozen base policy denoises `encode(s_{S_j})` from it, RTC-guided towards
        the committed actions if enabled;
-    3. `cycle_length` steps are executed: committed actions while the chunk is not ready, then the
-       new chunk's positions, exactly as `arli.schedule.source_at` says; the observation at the
-       next inference start `S_{j+1}` is kept for the next backbone call.
+    3. the cycle's steps are executed up to the next decision point: committed actions while the
+       chunk is not ready, then the new chunk's positions; the observation at the next inference
+       start `S_{j+1}` is kept for the next backbone call.
+
+No timing is derived here: which action plays at each step of a cycle, what is committed for the
+next one and where its backbone observation lies come from `arli.schedule.cycle_plan` (the
+episode's first cycle and every later one), evaluated at trace time into constant index arrays.
 
 The cycle emits its own complete latent transition `(s_rl, w, r, mask, discount, s_rl')`, since
 `s_rl'` is known at the next decision point, which is where the cycle ends. An episode that ends
@@ -28,6 +32,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from arli import schedule
 from arli.agents import dsrl, sac
 from arli.config import ConfigError, Timing
 from arli.envs.base import Env, EnvState
@@ -171,42 +176,47 @@ def _choose_w(spec, agent, act_mode: ActMode, s_rl, action_dim, key) -> jax.Arra
     raise ValueError(f"unknown act_mode {act_mode!r}")
 
 
-def _play(env: Env, env_state, obs, alive, actions, keys):
-    """Step the env through `actions` [n, A] while alive; returns per-step outputs."""
+def _play(env: Env, env_state, obs, alive, actions, keys, active=None):
+    """Step the env through `actions` [n, A] while alive (and `active` [n], if given); returns
+    per-step outputs. An inactive step leaves the env as it is (a first cycle shorter than the rest)."""
+    active = jnp.ones(actions.shape[:1], bool) if active is None else active
 
     def body(c, xs):
         s, o, alive = c
-        a, k = xs
+        a, k, act = xs
+        live = alive & act
         s2, o2, r, done, info = env.step(s, a, k)
-        s = jax.tree_util.tree_map(lambda new, old: jnp.where(alive, new, old), s2, s)
-        o = jnp.where(alive, o2, o)
+        s = jax.tree_util.tree_map(lambda new, old: jnp.where(live, new, old), s2, s)
+        o = jnp.where(live, o2, o)
         out = dict(
-            reward=jnp.where(alive, r, 0.0),
-            success=alive & info["success"],
-            truncated=alive & info["truncated"],
-            done=alive & done,
-            stepped=alive,
+            reward=jnp.where(live, r, 0.0),
+            success=live & info["success"],
+            truncated=live & info["truncated"],
+            done=live & done,
+            stepped=live,
             obs=o,
         )
-        return (s, o, alive & ~done), out
+        return (s, o, alive & ~(live & done)), out
 
-    (env_state, obs, alive), out = jax.lax.scan(body, (env_state, obs, alive), (actions, keys))
+    (env_state, obs, alive), out = jax.lax.scan(body, (env_state, obs, alive), (actions, keys, active))
     return env_state, obs, alive, out
 
 
-def _play_residual(env, spec, agent, act_mode, env_state, obs, alive, base_actions, next_base_action, key):
+def _play_residual(env, spec, agent, act_mode, env_state, obs, alive, base_actions, next_actions, active, key):
     """`_play` with residual RL: each step executes a_t + a_res, a_res = pi_rl(s_t, a_t).
 
     Emits one transition per step: ((s_t, a_t), a_res, r, mask, gamma, (s_{t+1}, a_{t+1})), where
-    a_{t+1} after the cycle's last step is the next cycle's first committed action. Reward: -1 per
-    step, 0 with mask 0 at success, -1/(1-gamma) with mask 0 at a failure terminal.
+    `next_actions[k]` is the base action of the step after step k (past the cycle's last step, the
+    next cycle's first). Reward: -1 per step, 0 with mask 0 at success, -1/(1-gamma) with mask 0
+    at a failure terminal. Inactive steps emit invalid transitions.
     """
     L, A = base_actions.shape
     b_w = agent.config.b_w if agent is not None else spec.b_w
 
     def body(c, xs):
-        s, o, alive = c
-        a, a_next, k = xs
+        s, o, alive_in = c
+        a, a_next, k, act = xs
+        alive = alive_in & act
         k_act, k_env = jax.random.split(k)
         x = jnp.concatenate([spec.rl_obs(o), a])
         if act_mode == "policy":
@@ -229,12 +239,11 @@ def _play_residual(env, spec, agent, act_mode, env_state, obs, alive, base_actio
         )
         out = dict(reward=jnp.where(alive, r, 0.0), success=success, truncated=truncated,
                    done=alive & done, stepped=alive, obs=o_next)
-        return (s, o_next, alive & ~done), (out, trans, alive)
+        return (s, o_next, alive_in & ~(alive & done)), (out, trans, alive)
 
-    next_actions = jnp.concatenate([base_actions[1:], next_base_action[None]], axis=0)
     keys = jax.random.split(key, L)
     (env_state, obs, alive_end), (out, trans, valid) = jax.lax.scan(
-        body, (env_state, obs, alive), (base_actions, next_actions, keys)
+        body, (env_state, obs, alive), (base_actions, next_actions, keys, active)
     )
     return env_state, obs, alive_end, out, (trans, valid)
 
@@ -257,9 +266,13 @@ def run_cycle(
     one compiled program with a per-run value.
     """
     T = spec.timing
-    H, d, e, L, n_pre = T.H, T.d, T.e, T.cycle_length, T.rl_offset
+    H, d, L = T.H, T.d, T.cycle_length
     A = env.action_dim
     k_pro, k_w, k_steps, k_reset = jax.random.split(key, 4)
+    # where each action of this cycle comes from: arli.schedule's plans, as constants at trace time
+    first, steady = schedule.cycle_plan(T, first=True), schedule.cycle_plan(T, first=False)
+    pick = lambda name: jnp.where(carry.start, jnp.asarray(getattr(first, name)), jnp.asarray(getattr(steady, name)))
+    kind, index, active, target = pick("kind"), pick("index"), pick("active"), pick("next_target")
 
     def decide(obs_rl, cur_committed, cur_valid):
         """pi_rl chooses w from s_rl; the base policy denoises encode(s_{S_j}) from it."""
@@ -267,64 +280,55 @@ def run_cycle(
         w = _choose_w(spec, agent, "base" if spec.residual else act_mode, s_rl, A, k_w)
         guidance = None
         if spec.rtc is not None:
-            prefix = rtc.prefix_weights(H, d, e, spec.rtc.schedule, spec.rtc.end)
+            prefix = rtc.prefix_weights(H, d, T.e, spec.rtc.schedule, spec.rtc.end)
             guidance = rtc.Guidance(target=cur_committed, weights=prefix * cur_valid * rtc_scale, beta=spec.rtc.beta)
         context = policy.encode(carry.obs_b)
         return s_rl, w, flow.denoise(policy, context, dsrl.to_chunk_noise(w, spec.noise, H, A), guidance)
 
-    def prologue(cur_committed):
-        """A new episode's first n_pre steps: the hold (or, zero-latency, the first chunk's prefix)."""
+    # 1. prologue: a new episode plays what is committed before its first decision (the hold)
+    alive0 = ~carry.finished
+    n_pro = len(first.prologue)
+    if n_pro:
         env_state, obs, alive, pro = _play(
             env, carry.env_state, carry.obs, alive0 & carry.start,
-            cur_committed[:n_pre], jax.random.split(k_pro, n_pre),
+            carry.committed[jnp.asarray(first.prologue)], jax.random.split(k_pro, n_pro),
         )
-        return env_state, obs, jnp.where(carry.start, alive, alive0), pro
-
-    alive0 = ~carry.finished
-    if T.first_chunk == "hold":
-        # 1. prologue: a new episode holds while its first chunk is computed from s_0; 2. decision
-        env_state, obs, alive, pro = prologue(carry.committed)
-        s_rl, w, chunk = decide(obs, carry.committed, carry.committed_valid)
-        cur_committed = carry.committed
+        alive = jnp.where(carry.start, alive, alive0)
     else:
-        # zero-latency first chunk: decided at s_0 and played from position 0 (its own prefix is
-        # what is committed); later cycles are the same as above since their prologue is empty
-        s_rl, w, chunk = decide(carry.obs, carry.committed, carry.committed_valid)
-        cur_committed = jnp.where(carry.start, chunk, carry.committed)
-        env_state, obs, alive, pro = prologue(cur_committed)
+        env_state, obs, alive = carry.env_state, carry.obs, alive0
+        pro = dict(done=jnp.zeros((1,), bool), success=jnp.zeros((1,), bool), stepped=jnp.zeros((1,), bool))
+    # 2. decision
+    s_rl, w, chunk = decide(obs, carry.committed, carry.committed_valid)
     decided = alive  # the decision is taken in a live episode
 
     # what is committed for the next cycle's steps S_{j+1}, S_{j+1}+1, ... (absolute time)
-    if T.mode == "async":
-        committed = jnp.zeros((H, A), jnp.float32).at[: H - e].set(chunk[e:])
-        committed_valid = jnp.arange(H) < H - e
-    else:
-        committed, committed_valid = _hold_committed(env, spec, env_state)
+    hold = env.hold_action(env_state)
+    committed = jnp.where((target >= 0)[:, None], chunk[jnp.clip(target, 0, H - 1)],
+                          jnp.where((target == -1)[:, None], hold[None], 0.0)).astype(jnp.float32)
+    committed_valid = target != -2
 
-    # 3. execute the cycle, step S_j + pos for pos in [n_pre, n_pre + L): committed actions until
-    #    the chunk is ready (pos < d), then the chunk, then (pos >= L) the next cycle's commitments
-    pos = n_pre + jnp.arange(L)
-    offset = 0 if T.mode == "async" else d
-    from_committed = cur_committed[jnp.clip(pos, 0, H - 1)]
-    from_chunk = chunk[jnp.clip(pos - offset, 0, H - 1)]
-    from_next = committed[jnp.clip(pos - L, 0, H - 1)]
-    actions = jnp.where((pos < d)[:, None], from_committed, jnp.where((pos < L)[:, None], from_chunk, from_next))
+    # 3. execute the cycle's steps: the chunk just decided, what was committed, or (past S_{j+1})
+    #    what is committed for the next cycle, as the plan says
+    safe = jnp.clip(index, 0, H - 1)
+    actions = jnp.where((kind == 0)[:, None], chunk[safe],
+                        jnp.where((kind == 1)[:, None], carry.committed[safe], committed[safe]))
     if spec.residual:
+        nxt = jnp.concatenate([actions[1:], committed[steady.index[0]][None]], axis=0)  # the base action one step later
         env_state, obs_end, alive_end, out, res = _play_residual(
-            env, spec, agent, act_mode, env_state, obs, alive, actions, committed[n_pre], k_steps
+            env, spec, agent, act_mode, env_state, obs, alive, actions, nxt, active, k_steps
         )
     else:
-        env_state, obs_end, alive_end, out = _play(env, env_state, obs, alive, actions, jax.random.split(k_steps, L))
+        env_state, obs_end, alive_end, out = _play(env, env_state, obs, alive, actions, jax.random.split(k_steps, L), active)
 
     obs_seq = jnp.concatenate([obs[None], out["obs"]], axis=0)  # [L+1, O]
-    obs_b_next = obs_seq[L - n_pre]  # s_{S_{j+1}}
+    obs_b_next = obs_seq[pick("next_backbone")]  # s_{S_{j+1}}
     s_rl_next = rl_state(spec, obs_b_next, committed[:d], obs_end)
 
     success = out["success"].any()
     ended = out["done"].any()
     truncated = out["truncated"].any()
     failed_terminal = ended & ~success & ~truncated
-    discount = jnp.float32(spec.gamma**L)
+    discount = jnp.where(carry.start, spec.gamma**first.steps, spec.gamma**steady.steps).astype(jnp.float32)
     if spec.reward == "dsrl":
         # -1 per chunk; success absorbs at 0; a failure terminal absorbs at -1 forever
         reward = jnp.where(success, 0.0, jnp.where(failed_terminal, -1.0 / (1.0 - discount), -1.0))
