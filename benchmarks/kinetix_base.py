@@ -1,56 +1,54 @@
-"""Base policies on Kinetix levels across delays: sync, naive async and RTC execution, d = 0..4, e = 4.
+"""Base policies on Kinetix levels across delays: sync, naive async and RTC execution, d = 0..4, e = 4,
+under the conditions a finetuning run starts from.
 
-    python benchmarks/kinetix_base.py [--levels l/mjc_swimmer ...] [--episodes 512]
+    python benchmarks/kinetix_base.py [--levels l/mjc_swimmer ...] [--episodes 512] [--noise repeated full]
 
-Writes results/kinetix/base/summary.json and summary.png. The RTC pipeline evaluated 2048
-episodes per point; the CPU default here is 512 (stated in the file). Levels of an earlier
-summary.json with the same episode count are kept, so levels can be measured one call at a time;
-each level records its command and the SHA-256 of the policy file it measured.
+Each cell is the base policy's success over `--episodes` fresh episodes with the `--preset`'s env
+action noise (cpu_kinetix: 0.1, RTC's benchmark) and first-chunk rule, drawing its noise `w` as
+the finetuning warm-up does (N(0, 1) clipped into pi_rl's support +-0.999 b_w; `train.start_mode`),
+once per noise parametrisation in `--noise` (repeated: one action-sized vector along the chunk,
+the paper's; full: the whole chunk). `--normal` adds plain N(0, I) noise (repeated) for reference.
+`success` is the repeated warm-up table (what the finetuning matrix starts from); `by_noise` holds
+every table measured. Writes results/kinetix/base/summary.json and summary.png; levels of an
+earlier summary.json with the same episode count and preset are kept, so levels can be measured
+one call at a time; each level records its command and the SHA-256 of the policy file it measured.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import json
 import sys
+import time
 from pathlib import Path
 
-
-from arli import checkpoint, presets
+from arli import checkpoint, presets, train
 from arli.envs.registry import base_policy_path
 from arli.experiments import plots
 from arli.experiments.compare import base_success_by_delay, machine
-from arli.rollout.simulate import RTCConfig
-
-
-def _from_pretrain(pretrain_dir: Path, level: str, shipped: Path, episodes: int):
-    """The success table `arli pretrain` measured for the same policy file and episode count, if any."""
-    name = level.replace("/", "_").replace(".json", "")
-    for d in [pretrain_dir / name, *sorted(pretrain_dir.glob(f"{name}_k*"))]:  # plain and delayed-expert pipelines
-        f, policy = d / "base_success_by_delay.json", d / "policy.msgpack"
-        if f.exists() and policy.exists() and policy.read_bytes() == shipped.read_bytes():
-            rec = json.loads(f.read_text())
-            if rec.get("episodes") == episodes:
-                return rec["success"]
-    return None
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--levels", nargs="+", default=["l/mjc_swimmer", "l/mjc_walker", "l/car_launch"])
     p.add_argument("--episodes", type=int, default=512)
+    p.add_argument("--preset", default="cpu_kinetix", help="the finetuning preset whose start conditions are measured")
+    p.add_argument("--noise", nargs="+", default=["repeated", "full"], choices=["repeated", "full"])
+    p.add_argument("--normal", action="store_true", help="also measure plain N(0, I) repeated noise")
+    p.add_argument("--delays", nargs="+", type=int, default=[0, 1, 2, 3, 4])
     p.add_argument("--out", default="results/kinetix/base")
-    p.add_argument("--pretrain-dir", default="runs/pretrain",
-                   help="reuse `arli pretrain`'s measurement when it evaluated this very policy with as many episodes")
     args = p.parse_args()
+    base_cfg = dataclasses.replace(presets.get_preset(args.preset), method="dsrl")
     out = {"benchmark": "kinetix_base", "command": "python " + " ".join(sys.argv), "machine": machine(),
-           "episodes": args.episodes, "e": 4, "H": 8, "noise": "repeated N(0, I)", "levels": {}, "missing": []}
+           "episodes": args.episodes, "preset": args.preset, "e": base_cfg.timing.e, "H": base_cfg.timing.H,
+           "env_action_noise": base_cfg.env_action_noise, "first_chunk": base_cfg.timing.first_chunk,
+           "noise": train.start_noise_description(base_cfg), "levels": {}, "missing": []}
     outdir = Path(args.out)
     previous = json.loads((outdir / "summary.json").read_text()) if (outdir / "summary.json").exists() else {}
-    if previous.get("episodes") == args.episodes:  # keep the other levels of an earlier call
-        out["levels"] = {k: {"command": previous.get("command"), **v}
-                         for k, v in previous.get("levels", {}).items() if k not in args.levels}
+    if (previous.get("episodes"), previous.get("preset")) == (args.episodes, args.preset):  # keep other levels
+        out["levels"] = {k: v for k, v in previous.get("levels", {}).items() if k not in args.levels}
         out["missing"] = [m for m in previous.get("missing", []) if m["level"] not in args.levels]
     for level in args.levels:
         env = f"kinetix/{level}"
@@ -59,15 +57,26 @@ def main() -> None:
         except FileNotFoundError as err:
             out["missing"].append({"level": level, "reason": str(err)})
             continue
-        cfg = presets.FinetuneConfig(env=env, rtc=RTCConfig("exp", 5.0))
-        success = _from_pretrain(Path(args.pretrain_dir), level, path, args.episodes)
-        if success is None:
-            success = base_success_by_delay(cfg, range(5), args.episodes)
+        t0 = time.time()
+        by_noise = {}
+        runs = [(kind, "warmup") for kind in args.noise] + ([("repeated", "base")] if args.normal else [])
+        for kind, mode in runs:
+            cfg = dataclasses.replace(base_cfg, env=env, noise=dataclasses.replace(base_cfg.noise, kind=kind))
+            name = train.start_noise_description(cfg) if mode == "warmup" else f"{kind} N(0, I), unclipped"
+            by_noise[name] = base_success_by_delay(cfg, args.delays, args.episodes, act_mode=mode)
+            print(level, name, json.dumps(by_noise[name]), flush=True)
+        first = next(iter(by_noise.values()))
         out["levels"][level] = {"policy": path.name, "policy_sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
-                                "command": out["command"], "success": success}
-        print(level, out["levels"][level]["success"], flush=True)
+                                "command": out["command"], "success": first, "by_noise": by_noise,
+                                "wall_s": time.time() - t0}
+        checkpoint.write_json(outdir / "summary.json", out)  # each finished level is kept
     out["missing"] = [m for m in out["missing"] if m["level"] not in out["levels"]]
     checkpoint.write_json(outdir / "summary.json", out)
+    plot(out, outdir / "summary.png")
+    print(f"wrote {outdir}/summary.json")
+
+
+def plot(out: dict, path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -76,13 +85,14 @@ def main() -> None:
     n = max(len(out["levels"]), 1)
     fig, axes = plt.subplots(1, n, figsize=(4.5 * n, 3.6), squeeze=False)
     for ax, (level, r) in zip(axes[0], out["levels"].items()):
-        ds = sorted(r["success"], key=int)
-        for k in ("sync", "async", "rtc"):
-            ax.plot([int(d) for d in ds], [r["success"][d][k] for d in ds], "o-", label=k)
+        for style, (name, table) in zip(("o-", "s--", "^:"), r.get("by_noise", {"": r["success"]}).items()):
+            ds = sorted(table, key=int)
+            for color, k in zip(("C0", "C1", "C2"), ("sync", "async", "rtc")):
+                label = f"{k} ({name.split(' ')[0]})" if name else k
+                ax.plot([int(d) for d in ds], [table[d][k] for d in ds], style, color=color, label=label)
         ax.set_ylim(0, 1)
         plots.style(ax, "inference delay d", "base success", level)
-    plots.save(fig, outdir / "summary.png")
-    print(f"wrote {outdir}/summary.json")
+    plots.save(fig, path)
 
 
 if __name__ == "__main__":

@@ -40,12 +40,14 @@ class TraceState:
 
 @dataclasses.dataclass(frozen=True)
 class TraceEnv:
-    """obs = [t]; records every executed action; succeeds at `success_step` (if >= 0)."""
+    """obs = [t]; records every executed action; succeeds at `success_step` and fails (a terminal
+    that is neither success nor time-out) at `fail_step` (each if >= 0)."""
 
     max_steps: int = 20
     action_dim: int = 2
     success_step: int = -1
     obs_dim: int = 1
+    fail_step: int = -1
 
     def reset(self, key):
         s = TraceState(jnp.zeros((), jnp.int32), jnp.full((self.max_steps, self.action_dim), jnp.nan))
@@ -55,9 +57,10 @@ class TraceEnv:
         log = s.log.at[s.t].set(action)
         t = s.t + 1
         success = t == self.success_step
-        timeout = (t >= self.max_steps) & ~success
+        failed = (t == self.fail_step) & ~success
+        timeout = (t >= self.max_steps) & ~success & ~failed
         obs = t.astype(jnp.float32)[None]
-        return TraceState(t, log), obs, success.astype(jnp.float32), success | timeout, {
+        return TraceState(t, log), obs, success.astype(jnp.float32), success | failed | timeout, {
             "success": success, "truncated": timeout}
 
     def hold_action(self, s):

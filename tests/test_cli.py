@@ -25,9 +25,9 @@ def test_finetune_resume_eval_plot(tmp_path, capsys):
     saved = json.load(open(f"{run}/config.json"))
     assert saved["config"]["env_steps"] == 400 and saved["arli_version"]
     capsys.readouterr()
-    cli.main(["eval", "--run-dir", run, "--episodes", "8"])
+    cli.main(["eval", "--run-dir", run, "--reproduce"])
     out = json.loads(capsys.readouterr().out)
-    assert 0.0 <= out["eval/success"][0] <= 1.0 and out["iteration"] == 34
+    assert out["iteration"] == 34 and out["eval/success"] == recs[-1]["eval/success"]  # from the checkpoint
     cli.main(["plot", "--run-dirs", run, "--out", str(tmp_path / "p.png")])
     assert (tmp_path / "p.png").stat().st_size > 1000
 

@@ -186,7 +186,7 @@ def test_ppo_kinetix_tiny_run():
         assert all(math.isfinite(v) for v in vals), (k, vals)
     assert hist["train/episodes"] == [16.0, 16.0]
     res = ppo.evaluate(make_kinetix(KinetixConfig(max_steps=8)), model, num_envs=4)
-    assert 0.0 <= res["eval/solve_rate"] <= 1.0
+    assert res["eval/episodes"] == 4 and res["eval/solve_rate"] == 0.0  # no swimmer reaches its goal in 8 steps
 
 
 # ---------------------------------------------------------------- demonstrations
@@ -242,7 +242,11 @@ def test_collect_demos_labels_are_expert_actions(tmp_path):
     data, stats = demos.collect_demos(env, expert, cfg, seed=0)
     M = stats["dataset_size"]
     assert data["obs"].shape == (M, 4) and data["actions"].shape == (M, 3, 1) and data["mask"].shape == (M, 3)
-    assert stats["episodes"] == 8 * 3 and 0.0 <= stats["expert_success_rate"] <= 1.0
+    assert stats["episodes"] == 8 * 3  # toy episodes last 6 steps: 3 finish in each env's 20 steps
+    assert M == 8 * 18  # every step of a finished episode starts a chunk; the unfinished tails do not
+    kept, kept_stats = demos.collect_demos(env, expert, dataclasses.replace(cfg, successful_only=True), seed=0)
+    assert kept_stats["dataset_size"] == 6 * stats["successes"]  # the successful episodes' steps only
+    assert stats["expert_success_rate"] == stats["successes"] / stats["episodes"]
     labels = np.asarray(expert.mean_action(jnp.asarray(data["obs"])))
     np.testing.assert_allclose(data["actions"][:, 0], labels, atol=1e-6)
     path = tmp_path / "d" / "demos.npz"

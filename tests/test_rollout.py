@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -87,6 +89,62 @@ def test_rtc_target_and_weights_follow_the_schedule(timing):
                 np.testing.assert_array_equal(np.asarray(carry.committed[i]), want, err_msg=f"chunk {j} position {i}")
         carry, trans, _, _ = cycle(policy, carry, jax.random.PRNGKey(10 + j))
         chunks.append(np.asarray(trans["actions"]).reshape(timing.H, 2))
+
+
+@pytest.mark.parametrize("residual", [False, True])
+def test_failure_terminal_absorbs_at_the_value_of_never_succeeding(residual):
+    """A terminal that is neither success nor time-out ends the latent MDP (mask 0) with the value
+    of -1 forever, -1 / (1 - discount); the transitions before it are -1 with mask 1."""
+    timing = Timing(8, 4, 4, 1)
+    env = TraceEnv(max_steps=30, action_dim=2, fail_step=13)  # the 13th action fails: step 12, cycle 2
+    spec = sim.RolloutSpec(timing=timing, noise=NoiseConfig("full"), gamma=0.9, residual=residual)
+    policy = identity_policy(1, 2, 8)
+    agent = None
+    if residual:
+        from arli.agents import residual as res, sac
+
+        cfg = dataclasses.replace(res.PAPER_KINETIX_RESIDUAL_SAC, hidden=8, depth=1, num_critics=2)
+        agent = sac.create(jax.random.PRNGKey(0), cfg, spec.rl_state_dim(1, 2), spec.w_dim(2))
+    carry = sim.init_carry(env, spec, jax.random.PRNGKey(1))
+    cyc = jax.jit(lambda c, k: sim.run_cycle(env, spec, policy, agent, "warmup", c, k))
+    rows = []
+    for j in range(3):
+        carry, trans, valid, stats = cyc(carry, jax.random.PRNGKey(10 + j))
+        rows.append((jax.tree_util.tree_map(np.asarray, trans), np.asarray(valid), stats))
+    if not residual:  # one chunk transition per cycle, discounted by gamma^4
+        (t0, _, s0), (t1, _, s1), (t2, _, s2) = rows
+        assert t0["rewards"] == t1["rewards"] == -1.0 and t0["masks"] == t1["masks"] == 1.0
+        np.testing.assert_allclose(t2["rewards"], -1.0 / (1.0 - 0.9**4), rtol=1e-6)
+        assert t2["masks"] == 0.0 and bool(s2["episodes"]) and not bool(s2["successes"])
+    else:  # one transition per step, discounted by gamma; the failing step (8) is the cycle's 2nd
+        trans, valid, stats = rows[2]
+        assert valid.tolist() == [True, True, False, False]  # the env is frozen after the terminal
+        np.testing.assert_allclose(trans["rewards"][:2], [-1.0, -1.0 / (1.0 - 0.9)], rtol=1e-6)
+        assert trans["masks"][:2].tolist() == [1.0, 0.0]
+    assert bool(carry.start)  # reset: the next episode starts with its prologue
+
+
+def test_an_episode_that_ends_mid_cycle_restarts_with_the_hold_prologue():
+    """Episode boundaries: an episode ends inside a cycle (success at its 6th action), the env is
+    frozen for the rest of the cycle, and the next episode holds for d - d_rl steps first."""
+    timing = Timing(8, 4, 4, 1)
+    env = TraceEnv(max_steps=30, action_dim=2, success_step=6)
+    spec = sim.RolloutSpec(timing=timing, noise=NoiseConfig("full"))
+    policy = identity_policy(1, 2, 8)
+    carry = sim.init_carry(env, spec, jax.random.PRNGKey(1))
+    cyc = jax.jit(lambda c, k, r: sim.run_cycle(env, spec, policy, None, "warmup", c, k, auto_reset=r), static_argnums=2)
+    carry, trans0, _, s0 = cyc(carry, jax.random.PRNGKey(2), True)  # steps 0..6, success after step 5
+    assert int(s0["env_steps"]) == 6 and bool(s0["successes"]) and bool(s0["episodes"])
+    assert trans0["rewards"] == 0.0 and trans0["masks"] == 0.0
+    assert bool(carry.start) and int(carry.env_state.t) == 0  # reset on the cycle boundary
+    np.testing.assert_array_equal(np.asarray(carry.committed[:4]), np.full((4, 2), -5.0))
+    carry, trans, _, s1 = cyc(carry, jax.random.PRNGKey(3), False)  # the next episode, kept to read its log
+    log = np.asarray(carry.env_state.log)
+    np.testing.assert_array_equal(log[:3], np.full((3, 2), -5.0))  # the hold prologue again
+    np.testing.assert_array_equal(log[3], -5.0)  # step 3 still plays the committed hold
+    np.testing.assert_array_equal(log[4:6], np.asarray(trans["actions"]).reshape(8, 2)[4:6])  # then A_0[4:]
+    np.testing.assert_array_equal(trans["obs"][0], 0.0)  # its backbone saw s_0 of the new episode
+    assert int(s1["env_steps"]) == 6 and bool(carry.finished)
 
 
 def test_rl_state_variants_have_documented_sizes():

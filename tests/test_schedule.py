@@ -58,15 +58,6 @@ def test_table_50_20_10_7():
     assert len(set(played)) == len(played)
 
 
-def test_episode_boundary_restarts_schedule():
-    # every episode starts at step 0 of its own clock: the first cycle holds again
-    t = Timing(H=8, e=4, d=4, d_rl=1)
-    episode_a = S.table(t, 10)
-    episode_b = S.table(t, 6)
-    assert episode_b == episode_a[:6]
-    assert episode_b[:4] == ["hold"] * 4
-
-
 def test_zero_latency_first_chunk():
     """RTC's Kinetix evaluation: a first chunk decided at s_0 plays e steps from position 0; chunk 1
     is inferred from s_{e-d} as in steady state (not a first chunk played for e + d steps)."""

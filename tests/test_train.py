@@ -61,6 +61,23 @@ def test_resume_with_other_config_is_refused(tmp_path):
         train.finetune(dataclasses.replace(cfg, gamma=0.9), tmp_path / "run", resume=True, progress=False)
 
 
+@pytest.mark.parametrize("damage", ["truncated", "garbage", "empty"])
+def test_a_damaged_checkpoint_is_refused_with_what_to_do(tmp_path, damage, capsys):
+    cfg = dataclasses.replace(CFG, env_steps=240, eval_every=160)
+    train.finetune(cfg, tmp_path / "run", progress=False)
+    ckpt = tmp_path / "run" / "checkpoint.msgpack"
+    raw = ckpt.read_bytes()
+    ckpt.write_bytes({"truncated": raw[: len(raw) // 2], "garbage": b"\x00not msgpack" * 50, "empty": b""}[damage])
+    with pytest.raises(ValueError, match="not a readable arli checkpoint|not an arli checkpoint|incomplete arli checkpoint") as err:
+        train.finetune(cfg, tmp_path / "run", resume=True, progress=False)
+    assert "restore a copy, or delete it" in str(err.value)
+    from arli import cli
+
+    with pytest.raises(SystemExit) as code:  # the CLI says it in one line, without a traceback
+        cli.main(["eval", "--run-dir", str(tmp_path / "run")])
+    assert code.value.code == 2 and "restore a copy, or delete it" in capsys.readouterr().err
+
+
 def test_resume_on_a_changed_base_policy_file_is_refused(tmp_path):
     from arli.policies import flow
 
@@ -199,9 +216,9 @@ def test_sampled_noise_evaluation_is_added_beside_the_mean_one(tmp_path):
     assert both["curve"] == plain["curve"] and both["train_curve"] == plain["train_curve"]  # nothing else changes
     assert len(both["curve_sampled"]) == len(both["curve"])
     assert both["curve_sampled"][0] == both["curve"][0]  # the first point is the base policy
-    # the last sampled evaluation is pi_rl sampling its noise, evaluated again from the checkpoint
+    # the last evaluations are those of the checkpointed pi_rl: re-run from the checkpoint with the
+    # run's own keys, they give the logged numbers exactly
     recs = checkpoint.read_jsonl(tmp_path / "both" / "metrics.jsonl")
-    again = train.evaluate_run(tmp_path / "both", cfg.eval_episodes)
-    assert set(again) >= {"eval/success", "eval/success_sampled", "eval/base_success"}
-    assert recs[-1]["eval/success_sampled"] == both["final_success_sampled"]
-    assert all(0.0 <= x <= 1.0 for x in both["final_success_sampled"])
+    again = train.evaluate_run(tmp_path / "both", cfg.eval_episodes, reproduce=True)
+    assert again["eval/success"] == recs[-1]["eval/success"] == both["final_success"]
+    assert again["eval/success_sampled"] == recs[-1]["eval/success_sampled"] == both["final_success_sampled"]

@@ -114,12 +114,16 @@ def load(path: str | Path, template: Any, config: Any = None, may_differ: tuple[
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no checkpoint at {path}")
+    fix = ("arli writes its checkpoints atomically, so the file was changed or cut off by something else: "
+           "restore a copy, or delete it (and metrics.jsonl) to start the run again")
     try:
         payload = serialization.msgpack_restore(path.read_bytes())
     except Exception as err:
-        raise ValueError(f"{path} is not a readable arli checkpoint ({err})") from err
+        raise ValueError(f"{path} is not a readable arli checkpoint ({type(err).__name__}: {err}); {fix}") from err
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
-        raise ValueError(f"{path} is not an arli checkpoint (format {payload.get('format') if isinstance(payload, dict) else None!r})")
+        raise ValueError(f"{path} is not an arli checkpoint (format {payload.get('format') if isinstance(payload, dict) else None!r}); {fix}")
+    if not {"meta", "config", "leaves"} <= set(payload) or not isinstance(payload["leaves"], dict):
+        raise ValueError(f"{path} is an incomplete arli checkpoint; {fix}")
     if config is not None:
         saved = json.loads(payload["config"])
         now = json.loads(json.dumps(dataclasses.asdict(config), default=_json_default))

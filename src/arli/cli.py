@@ -53,6 +53,9 @@ class Eval:
     """A finetuning run directory."""
     episodes: int = 256
     """Evaluation episodes per seed."""
+    reproduce: bool = False
+    """Re-run the run's own last evaluation (its keys and episode count, `--episodes` ignored) from
+    the checkpoint: the numbers must equal the last row of metrics.jsonl."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -158,7 +161,7 @@ def _train_base(a: TrainBase) -> None:
 def _eval(a: Eval) -> None:
     from arli import train
 
-    print(json.dumps(train.evaluate_run(a.run_dir, a.episodes), indent=2))
+    print(json.dumps(train.evaluate_run(a.run_dir, a.episodes, reproduce=a.reproduce), indent=2))
 
 
 def _plot(a: Plot) -> None:

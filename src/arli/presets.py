@@ -81,9 +81,10 @@ class FinetuneConfig:
 
 PRESETS: dict[str, FinetuneConfig] = {
     # Paper appendix tables (Kinetix): exact values; a GPU preset (~1 s per transition on 2 CPU cores).
+    # The env's action noise 0.1 is RTC's Kinetix benchmark, which the paper's experiments use.
     "paper_kinetix": FinetuneConfig(
-        env="kinetix/l/mjc_swimmer", timing=Timing(H=8, e=4, d=4, d_rl=1), noise=dsrl.PAPER_KINETIX_NOISE,
-        rtc=RTCConfig("exp", 5.0), sac=dsrl.PAPER_KINETIX_SAC, gamma=0.999, num_envs=1, env_steps=1_000_000,
+        env="kinetix/l/mjc_swimmer", env_action_noise=0.1, timing=Timing(H=8, e=4, d=4, d_rl=1),
+        noise=dsrl.PAPER_KINETIX_NOISE, rtc=RTCConfig("exp", 5.0), sac=dsrl.PAPER_KINETIX_SAC, gamma=0.999, num_envs=1, env_steps=1_000_000,
         warmup_transitions=500, eval_every=20_000, eval_episodes=50,
     ),
     # Kinetix on 2 CPU cores: the paper's networks and timing with 2 critics, UTD 2 and 8 envs per
@@ -91,8 +92,9 @@ PRESETS: dict[str, FinetuneConfig] = {
     # and pi_rl sees only the observation features that vary over the base policy's demonstrations;
     # reported beside paper_kinetix, never for it.
     "cpu_kinetix": FinetuneConfig(
-        env="kinetix/l/mjc_swimmer", timing=Timing(H=8, e=4, d=4, d_rl=1), noise=dsrl.PAPER_KINETIX_NOISE,
-        rtc=RTCConfig("exp", 5.0), sac=dataclasses.replace(dsrl.PAPER_KINETIX_SAC, num_critics=2, utd=2),
+        env="kinetix/l/mjc_swimmer", env_action_noise=0.1, timing=Timing(H=8, e=4, d=4, d_rl=1),
+        noise=dsrl.PAPER_KINETIX_NOISE, rtc=RTCConfig("exp", 5.0),
+        sac=dataclasses.replace(dsrl.PAPER_KINETIX_SAC, num_critics=2, utd=2),
         residual_sac=dataclasses.replace(residual.PAPER_KINETIX_RESIDUAL_SAC, num_critics=2, utd=1),
         rl_obs="varying", gamma=0.999, num_envs=8, env_steps=200_000, warmup_transitions=512,
         eval_every=10_000, eval_episodes=50, eval_sampled=True, buffer_capacity=100_000, seeds=(0, 1, 2),

@@ -296,7 +296,7 @@ def finetune_batch(cfgs, run_dirs, resume: bool = False, progress: bool = True) 
     runs = [_Run(c, Path(d), slice(i * S, (i + 1) * S)) for i, (c, d) in enumerate(zip(cfgs, run_dirs))]
     num_updates = sac_config(cfg).utd * cfg.num_envs * spec.transitions_per_cycle
     warm_j, train_j, eval_j = _block_fns(env, spec, num_updates, cfg.eval_episodes)
-    eval_key = lambda i: jax.vmap(lambda s: jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(s), 99), i))(seeds)
+    eval_key = lambda i: _eval_keys(seeds, i)
     digest = base_policy_digest(cfg)
     template = jax.vmap(lambda s: init_state(cfg, env, spec, s))(seeds)
 
@@ -418,8 +418,15 @@ def _record(iteration: int, ts: TrainState, metrics: dict[str, Any], prev: dict 
     return json.loads(json.dumps(rec, default=float))
 
 
-def evaluate_run(run_dir: str | Path, episodes: int) -> dict:
-    """Evaluate a saved run's pi_rl (mean and sampled noise) and its base policy on `episodes` fresh episodes per seed."""
+def _eval_keys(seeds: jax.Array, iteration: int) -> jax.Array:
+    """The evaluation keys of a run's evaluation after `iteration` training iterations, per seed."""
+    return jax.vmap(lambda s: jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(s), 99), iteration))(seeds)
+
+
+def evaluate_run(run_dir: str | Path, episodes: int, reproduce: bool = False) -> dict:
+    """Evaluate a saved run's pi_rl (mean and sampled noise) and its base policy on `episodes` fresh
+    episodes per seed. `reproduce`: with the run's own keys and episode count of its last
+    evaluation, which then gives exactly the numbers of the last metrics row."""
     run_dir = Path(run_dir)
     cfg_path = run_dir / "config.json"
     if not cfg_path.exists():
@@ -428,8 +435,12 @@ def evaluate_run(run_dir: str | Path, episodes: int) -> dict:
     env, spec, policy, seeds, rtc_scale = setup_batch([cfg])
     template = jax.vmap(lambda s: init_state(cfg, env, spec, s))(seeds)
     ts, meta = checkpoint.load(run_dir / "checkpoint.msgpack", template, config=cfg)
+    if reproduce:
+        episodes = cfg.eval_episodes
+        keys = _eval_keys(seeds, meta["iteration"])
+    else:
+        keys = jax.vmap(lambda s: jax.random.fold_in(jax.random.PRNGKey(s), 12345))(seeds)
     _, _, eval_j = _block_fns(env, spec, 1, episodes)
-    keys = jax.vmap(lambda s: jax.random.fold_in(jax.random.PRNGKey(s), 12345))(seeds)
     trained = np.asarray(eval_j(policy, ts.agent, keys, rtc_scale, "mean"))
     sampled = np.asarray(eval_j(policy, ts.agent, keys, rtc_scale, "policy"))
     base = np.asarray(eval_j(policy, ts.agent, keys, rtc_scale, start_mode(spec)))

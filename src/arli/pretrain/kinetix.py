@@ -235,9 +235,11 @@ def pretrain(cfg: PretrainConfig) -> Path:
     return policy_path
 
 
-def model_card(policy_path: Path, success_by_delay: dict, episodes: int, cfg: PretrainConfig | None = None) -> str:
+def model_card(policy_path: Path, success_by_delay: dict, episodes: int, cfg: PretrainConfig | None = None,
+               conditions: dict | None = None) -> str:
     """A short markdown model card: how the policy was trained, data size, success at d = 0..4."""
     _, meta = flow.load_policy(policy_path)
+    conditions = conditions or {"env_action_noise": "?", "noise": "?", "first_chunk": "?"}
     start = ""
     if cfg is not None and cfg.expert_start_solutions:
         start = (f"\n  PPO episodes started, with probability {cfg.expert_start_prob}, from a state on one of "
@@ -257,7 +259,9 @@ def model_card(policy_path: Path, success_by_delay: dict, episodes: int, cfg: Pr
 - Demonstrations: {meta.get('demo_samples')} chunks (H = 8) from successful expert episodes with Gaussian
   action noise {meta.get('env_action_noise')} in the env; expert success while collecting {meta.get('demo_expert_success')}.
 - BC: flow matching, {meta.get('bc_epochs')} epochs, 5 Euler steps; final loss {np.round(meta.get('bc_loss', [np.nan])[-1], 4)}.
-- Success of the base policy (repeated N(0, I) noise, e = 4, H = 8, {episodes} episodes each):
+- Success of the base policy under the conditions finetuning starts from (`cpu_kinetix`: env action
+  noise {conditions['env_action_noise']}, {conditions['noise']}, first chunk `{conditions['first_chunk']}`;
+  e = 4, H = 8, {episodes} episodes each):
 
 | d | async | async + RTC | sync |
 |---|---|---|---|
@@ -270,18 +274,21 @@ def finish(cfg: PretrainConfig, ship: bool = False, delay_episodes: int = 512) -
     import shutil
     from importlib import resources
 
+    from arli import presets, train
     from arli.experiments.compare import base_success_by_delay
     from arli.envs.registry import shipped_policy_name
-    from arli.presets import FinetuneConfig
-    from arli.rollout.simulate import RTCConfig
 
     policy_path = pretrain(cfg)
     env_name = f"kinetix/{cfg.level}"
-    fc = FinetuneConfig(env=env_name, base_policy=str(policy_path), rtc=RTCConfig("exp", 5.0))
+    # the conditions a `cpu_kinetix` finetuning run starts from: env noise, warm-up noise, first chunk
+    fc = dataclasses.replace(presets.get_preset("cpu_kinetix"), env=env_name, base_policy=str(policy_path), method="dsrl")
     by_delay = base_success_by_delay(fc, range(fc.timing.e + 1), delay_episodes, seed=cfg.seed)
-    card = model_card(policy_path, by_delay, delay_episodes, cfg)
+    conditions = {"env_action_noise": fc.env_action_noise, "noise": train.start_noise_description(fc),
+                  "first_chunk": fc.timing.first_chunk}
+    card = model_card(policy_path, by_delay, delay_episodes, cfg, conditions)
     out = policy_path.parent
-    checkpoint.write_json(out / "base_success_by_delay.json", {"episodes": delay_episodes, "success": by_delay})
+    checkpoint.write_json(out / "base_success_by_delay.json",
+                          {"episodes": delay_episodes, "success": by_delay, "conditions": conditions})
     checkpoint.atomic_write_bytes(out / "MODEL_CARD.md", card.encode())
     print(card)
     if ship:
