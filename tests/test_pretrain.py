@@ -69,3 +69,24 @@ def test_pipeline_end_to_end_resumes_and_guards_its_work_dir(tmp_path):
     policy_path.unlink()
     pretrain(dataclasses.replace(cfg, bc_epochs=2))
     assert flow.load_policy(policy_path)[1]["bc_epochs"] == 2
+
+
+def test_an_expert_that_solves_nothing_stops_the_pipeline_with_the_next_recipe(tmp_path, capsys):
+    """No traceback and no demonstration stage after a useless expert: one line naming what to change."""
+    from arli import cli
+    from arli.pretrain.kinetix import StageFailed
+
+    cfg = dataclasses.replace(_tiny(tmp_path), demos=demos.DemoConfig(num_envs=4, num_steps=24, H=8))
+    with pytest.raises(StageFailed, match=r"stage 1/3: the expert .* solved 0 of 2 episodes.*--expert-dense-scale 1.0"):
+        pretrain(cfg)
+    out = tmp_path / "l_mjc_swimmer_k4"
+    assert (out / "expert.msgpack").exists() and not (out / "demos.npz").exists()
+    with pytest.raises(StageFailed, match="--expert-start-solutions 8"):  # the walker's recipe did not do it either
+        pretrain(dataclasses.replace(cfg, expert_dense_scale=1.0, work_dir=str(tmp_path / "dense")))
+    with pytest.raises(SystemExit) as code:
+        cli.main(["pretrain", "kinetix/l/mjc_swimmer", "--work-dir", str(tmp_path), "--ppo.num-envs", "4",
+                  "--ppo.num-steps", "8", "--ppo.num-minibatches", "2", "--ppo.update-epochs", "1",
+                  "--ppo.total-timesteps", "32", "--ppo.hidden", "8", "--expert-eval-episodes", "2",
+                  "--demos.num-envs", "4", "--demos.num-steps", "24"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code.value.code == 2 and len(err) == 1 and err[0].startswith("arli pretrain: error: stage 1/3")

@@ -162,14 +162,44 @@ def _with_start_states(cfg: PretrainConfig, env, path: Path) -> StartStates:
         actions, lengths, stats = search.shoot(make_kinetix(KinetixConfig(level=cfg.level)), cfg.seed,
                                                cfg.expert_start_solutions, max_batches=cfg.shooting_batches)
         if len(lengths) == 0:
-            raise RuntimeError(f"random shooting found no solution of {cfg.level} in {stats['tried']} sequences; "
-                               "raise --shooting-batches or set --expert-start-solutions 0")
+            raise StageFailed(f"random shooting found no solution of {cfg.level} in {stats['tried']} sequences; "
+                              "raise --shooting-batches or set --expert-start-solutions 0")
         buf = io.BytesIO()
         np.savez(buf, actions=actions, lengths=lengths, meta=np.array(json.dumps(stats)))
         checkpoint.atomic_write_bytes(path, buf.getvalue())
         print(json.dumps(stats))
     states, obs = search.trajectory_states(env, actions, lengths)
     return StartStates(env, states, obs, cfg.expert_start_prob)
+
+
+class StageFailed(ConfigError):
+    """A pipeline stage that cannot lead to a base policy; the message names what to change."""
+
+
+RECIPES = """\
+| what the expert's PPO training shows | recipe (flags) | the shipped level that needed it |
+|---|---|---|
+| it solves episodes | plain (the defaults) | l/mjc_swimmer |
+| no solve; its episodes run to the time limit (it stands still, away from the hazard) | `--expert-dense-scale 1.0` | l/mjc_walker |
+| no solve with dense scale 1.0; its progress stalls at a gap or obstacle | `--expert-dense-scale 1.0 --expert-start-solutions 8` | l/car_launch |
+| no solve with start states either | more steps (`--ppo.total-timesteps`), or another level |  |
+"""
+"""The decision table `arli pretrain` follows when an expert solves nothing (README, model cards)."""
+
+
+def recipe_hint(cfg: PretrainConfig, log: list[dict]) -> str:
+    """The next recipe to try (`RECIPES`) for an expert that solved nothing, from its PPO log."""
+    tail = [r for r in log[-8:] if r.get("train/episode_length") is not None]
+    length = float(np.mean([r["train/episode_length"] for r in tail])) if tail else float("nan")
+    stands_still = bool(tail) and length >= 0.9 * 256
+    if cfg.expert_start_solutions:
+        return "train longer (--ppo.total-timesteps) or pick another level: start states did not help"
+    if cfg.expert_dense_scale is None or cfg.expert_dense_scale < 1.0:
+        if stands_still:
+            return (f"its episodes last {length:.0f} of 256 steps (it stands still, away from the hazard): "
+                    "rerun with --expert-dense-scale 1.0")
+        return "rerun with --expert-dense-scale 1.0, or train longer (--ppo.total-timesteps)"
+    return "its progress stalls: rerun with --expert-dense-scale 1.0 --expert-start-solutions 8 (start states from random shooting)"
 
 
 def pretrain(cfg: PretrainConfig) -> Path:
@@ -205,12 +235,20 @@ def pretrain(cfg: PretrainConfig) -> Path:
         ckpt.unlink(missing_ok=True)
         print(json.dumps(result))
     expert, _, expert_meta = ppo.load_expert(expert_path)
+    solved = expert_meta.get("eval/solve_rate") or expert_meta.get("eval/solve_rate_stochastic")
+    if not solved and cfg.demos.successful_only:  # (--demos.no-successful-only keeps failed demonstrations)
+        log = checkpoint.read_jsonl(str(expert_path) + ".jsonl") if Path(str(expert_path) + ".jsonl").exists() else []
+        raise StageFailed(
+            f"stage 1/3: the expert in {expert_path} solved 0 of {expert_meta.get('eval/episodes')} episodes after "
+            f"{expert_meta.get('env_steps')} steps, so no demonstrations can be made; {recipe_hint(cfg, log)}")
     if not demos_path.exists():
         print("[2/3] demonstrations")
         env = _expert_env(cfg, action_noise=cfg.env_action_noise)
         data, stats = demos_mod.collect_demos(env, expert, cfg.demos, cfg.seed)
         if stats["dataset_size"] == 0:
-            raise RuntimeError(f"the expert in {expert_path} solved no episode; train it longer (--ppo.total-timesteps)")
+            raise StageFailed(f"stage 2/3: the expert in {expert_path} solved none of {stats['episodes']} demonstration "
+                              f"episodes under the env's action noise {cfg.env_action_noise}; train it longer "
+                              "(--ppo.total-timesteps, --expert-init to continue it)")
         demos_mod.save_demos(demos_path, data, stats | {"level": cfg.level, "env_action_noise": cfg.env_action_noise})
     data, demo_stats = demos_mod.load_demos(demos_path)
     if not policy_path.exists():

@@ -1,0 +1,205 @@
+"""The base-policy protocol of the runtime: `encode(obs) -> context`, `denoise(context, w, guidance)
+-> chunk`, plus metadata (DESIGN.md section 8).
+
+The split is what ARLI's timing needs (DESIGN.md section 2): the backbone (`encode`, slow) runs on
+`s_{t-d}` as soon as a chunk is due, the action expert (`denoise`, fast) runs once `pi_rl` has chosen
+the noise `w`. Everything crossing the protocol is numpy (or an opaque context), so a backend can be
+arli's flow policy in this process (`FlowBackend`), a VLA in its own process behind the policy server
+(`arli.runtime.client.RemoteBackend`), or either with an emulated latency (`SlowBackend`).
+
+Conventions every backend shares (recorded in `PolicyMetadata`):
+- the noise handed to `denoise` is the flow sampler's initial state `x_0 = w`, shape `[H, A]`
+  (DSRL's repeated `[A]` noise is expanded by the caller with `arli.agents.dsrl.to_chunk_noise`);
+- flow time runs `tau = 0` noise -> `tau = 1` data (RTC Kinetix; pi0/openpi adapters flip it);
+- RTC guidance is an `arli.policies.rtc.Guidance`: the target `[H, A]` by absolute time, the prefix
+  weights `[H]` (zero where nothing is committed) and the static `beta`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Any, Protocol, runtime_checkable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from arli.policies import flow, rtc
+
+TIME_CONVENTION = "tau=0 noise, tau=1 data"
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicyMetadata:
+    """What a client must know about a base policy before calling it (sent first by the server)."""
+
+    H: int
+    """Chunk length: actions per `denoise` call."""
+    action_dim: int
+    """Size of one action; a chunk is `[H, action_dim]`."""
+    obs_shape: tuple[int, ...]
+    """Shape of the observation `encode` takes (flat vectors for arli's flow policies)."""
+    obs_dtype: str = "float32"
+    """Dtype of the observation."""
+    noise_shape: tuple[int, ...] = ()
+    """Shape of the noise `w` (`x_0`) `denoise` takes; `(H, action_dim)` when left empty."""
+    time_convention: str = TIME_CONVENTION
+    """Flow-time convention of `denoise`; arli's is tau=0 noise."""
+    num_steps: int = 5
+    """Euler steps of the sampler."""
+    step_time_s: float | None = None
+    """Control period the chunks were trained for, in seconds (None: simulator steps, any rate)."""
+    name: str = ""
+    """What is served (a file name or model id), for logs."""
+
+    def __post_init__(self):
+        if self.H < 1 or self.action_dim < 1:
+            raise ValueError(f"PolicyMetadata needs H >= 1 and action_dim >= 1, got H={self.H}, action_dim={self.action_dim}")
+        if not self.noise_shape:
+            object.__setattr__(self, "noise_shape", (self.H, self.action_dim))
+        object.__setattr__(self, "obs_shape", tuple(int(x) for x in self.obs_shape))
+        object.__setattr__(self, "noise_shape", tuple(int(x) for x in self.noise_shape))
+
+    @property
+    def chunk_shape(self) -> tuple[int, int]:
+        """Shape of one chunk, `(H, action_dim)`."""
+        return (self.H, self.action_dim)
+
+    def to_dict(self) -> dict[str, Any]:
+        """A msgpack/JSON-ready dict (lists for shapes)."""
+        d = dataclasses.asdict(self)
+        d["obs_shape"], d["noise_shape"] = list(self.obs_shape), list(self.noise_shape)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> PolicyMetadata:
+        """Inverse of `to_dict`; unknown keys (a newer server) are ignored, missing required ones raise."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        missing = {"H", "action_dim", "obs_shape"} - set(d)
+        if missing:
+            raise ValueError(f"policy metadata lacks {sorted(missing)}; is the server an arli policy server?")
+        return cls(**{k: (tuple(v) if k.endswith("_shape") else v) for k, v in d.items() if k in names})
+
+
+@runtime_checkable
+class BasePolicy(Protocol):
+    """A chunking flow policy split into backbone and action expert (module docstring)."""
+
+    metadata: PolicyMetadata
+
+    def encode(self, obs: np.ndarray) -> Any:
+        """Backbone on one observation -> an opaque context (blocks until it is computed)."""
+        ...
+
+    def denoise(self, context: Any, w: np.ndarray, guidance: rtc.Guidance | None = None) -> np.ndarray:
+        """Action expert from noise `w [H, A]`, RTC-guided if `guidance` -> chunk `[H, A]` float32."""
+        ...
+
+    def warmup(self, beta: float | None = None) -> None:
+        """Run every program once (plain and, with `beta`, guided) so later calls exclude compilation."""
+        ...
+
+
+def check_obs(meta: PolicyMetadata, obs: Any) -> np.ndarray:
+    """`obs` as an array of the metadata's shape and dtype, or a ValueError saying what was expected."""
+    a = np.asarray(obs)
+    if a.shape != meta.obs_shape:
+        raise ValueError(f"obs has shape {a.shape}, the policy takes {meta.obs_shape}")
+    if not np.issubdtype(a.dtype, np.number) or np.issubdtype(a.dtype, np.complexfloating):
+        raise ValueError(f"obs has dtype {a.dtype}, the policy takes real numbers ({meta.obs_dtype})")
+    return a.astype(meta.obs_dtype, copy=False)
+
+
+def check_noise(meta: PolicyMetadata, w: Any) -> np.ndarray:
+    """`w` as a float32 array of the metadata's noise shape, or a ValueError."""
+    a = np.asarray(w)
+    if a.shape != meta.noise_shape or not np.issubdtype(a.dtype, np.floating):
+        raise ValueError(f"noise w has shape {a.shape} and dtype {a.dtype}, the policy takes float {meta.noise_shape}")
+    return a.astype(np.float32, copy=False)
+
+
+def check_guidance(meta: PolicyMetadata, target: Any, weights: Any, beta: Any) -> rtc.Guidance:
+    """An RTC guidance from wire values, or a ValueError naming the wrong part."""
+    y, wt = np.asarray(target), np.asarray(weights)
+    if y.shape != meta.chunk_shape or not np.issubdtype(y.dtype, np.floating):
+        raise ValueError(f"rtc_target has shape {y.shape} and dtype {y.dtype}, expected float {meta.chunk_shape}")
+    if wt.shape != (meta.H,) or not np.issubdtype(wt.dtype, np.floating):
+        raise ValueError(f"rtc_weights has shape {wt.shape} and dtype {wt.dtype}, expected float ({meta.H},)")
+    if isinstance(beta, bool) or not isinstance(beta, (int, float)) or not beta > 0:
+        raise ValueError(f"rtc_beta must be a positive number, got {beta!r}")
+    return rtc.Guidance(target=y.astype(np.float32), weights=wt.astype(np.float32), beta=float(beta))
+
+
+class FlowBackend:
+    """An arli `FlowPolicy` in this process: jit-compiled `encode` and `denoise` (plain and guided).
+
+    The policy's parameters are an explicit argument of the compiled programs (never baked into
+    them); the graph definition is static.
+    """
+
+    def __init__(self, policy: flow.FlowPolicy, name: str = "", step_time_s: float | None = None):
+        c = policy.config
+        self.metadata = PolicyMetadata(
+            H=c.H, action_dim=c.action_dim, obs_shape=(c.obs_dim,), num_steps=c.num_steps,
+            step_time_s=step_time_s, name=name,
+        )
+        self._graphdef, self._params = nnx.split(policy)
+        g = self._graphdef
+        self._encode = jax.jit(lambda p, obs: nnx.merge(g, p).encode(obs))
+        self._denoise = jax.jit(lambda p, ctx, w: flow.denoise(nnx.merge(g, p), ctx, w))
+        self._denoise_rtc = jax.jit(lambda p, ctx, w, gd: flow.denoise(nnx.merge(g, p), ctx, w, gd))
+
+    def encode(self, obs: np.ndarray) -> jax.Array:
+        """Backbone context `[context_dim]` of one observation (blocks until computed)."""
+        obs = check_obs(self.metadata, obs)
+        return jax.block_until_ready(self._encode(self._params, jnp.asarray(obs)))
+
+    def denoise(self, context: jax.Array, w: np.ndarray, guidance: rtc.Guidance | None = None) -> np.ndarray:
+        """Chunk `[H, A]` from noise `w [H, A]`, RTC-guided if `guidance` (DESIGN.md sections 3, 4)."""
+        w = jnp.asarray(check_noise(self.metadata, w))
+        if guidance is None:
+            out = self._denoise(self._params, context, w)
+        else:
+            gd = rtc.Guidance(jnp.asarray(guidance.target, jnp.float32), jnp.asarray(guidance.weights, jnp.float32),
+                              guidance.beta)
+            out = self._denoise_rtc(self._params, context, w, gd)
+        return np.asarray(out, np.float32)
+
+    def warmup(self, beta: float | None = None) -> None:
+        """Compile encode and denoise (guided too when `beta` is given) on zero inputs."""
+        m = self.metadata
+        ctx = self.encode(np.zeros(m.obs_shape, m.obs_dtype))
+        self.denoise(ctx, np.zeros(m.noise_shape, np.float32))
+        if beta is not None:
+            self.denoise(ctx, np.zeros(m.noise_shape, np.float32),
+                         rtc.Guidance(np.zeros(m.chunk_shape, np.float32), np.zeros(m.H, np.float32), float(beta)))
+
+
+class SlowBackend:
+    """Another backend with added latency per call: emulates a VLA backbone (e.g. 80 ms at 50 Hz is
+    d = 4) or a slow action expert, for timing tests and benchmarks."""
+
+    def __init__(self, inner: BasePolicy, encode_ms: float = 0.0, denoise_ms: float = 0.0):
+        if encode_ms < 0 or denoise_ms < 0:
+            raise ValueError(f"added latencies must be >= 0 ms, got encode_ms={encode_ms}, denoise_ms={denoise_ms}")
+        self.inner, self.encode_ms, self.denoise_ms = inner, float(encode_ms), float(denoise_ms)
+        self.metadata = inner.metadata
+
+    def encode(self, obs: np.ndarray) -> Any:
+        """The inner encode, then `encode_ms` more."""
+        ctx = self.inner.encode(obs)
+        time.sleep(self.encode_ms / 1000.0)
+        return ctx
+
+    def denoise(self, context: Any, w: np.ndarray, guidance: rtc.Guidance | None = None) -> np.ndarray:
+        """The inner denoise, then `denoise_ms` more."""
+        out = self.inner.denoise(context, w, guidance)
+        time.sleep(self.denoise_ms / 1000.0)
+        return out
+
+    def warmup(self, beta: float | None = None) -> None:
+        """Warm up the inner backend (without the added latency)."""
+        self.inner.warmup(beta)
+
