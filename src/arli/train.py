@@ -323,11 +323,10 @@ def finetune_batch(cfgs, run_dirs, resume: bool = False, progress: bool = True) 
     total_iters = math.ceil(max(cfg.env_steps - warm_steps, 0) / (cfg.num_envs * L))
     block = max(1, math.ceil(cfg.eval_every / (cfg.num_envs * L)))
     name = "+".join(c.method for c in cfgs)
-    from rich.progress import Progress
+    from arli.progress import track
 
     t0 = time.time()
-    with Progress(disable=not progress, transient=True) as bar:
-        task = bar.add_task(f"{name} finetune", total=total_iters, completed=done_iters)
+    with track(f"{name} finetune", total_iters, completed=done_iters, enabled=progress) as bar:
         try:
             while done_iters < total_iters:
                 n = min(block, total_iters - done_iters)
@@ -345,7 +344,7 @@ def finetune_batch(cfgs, run_dirs, resume: bool = False, progress: bool = True) 
                     r.history.append(rec)
                     checkpoint.append_jsonl(r.metrics, rec)
                 save(ts, done_iters)
-                bar.update(task, completed=done_iters, description=f"{name} eval/success={succ.mean():.2f}")
+                bar.update(completed=done_iters, info=f"env steps {float(np.asarray(ts.env_steps).mean()):.0f}, eval/success={succ.mean():.2f}")
         except KeyboardInterrupt:
             save(ts, done_iters)
             print(f"\ninterrupted: checkpoint saved at iteration {done_iters}; continue with --resume")

@@ -20,7 +20,6 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from flax import nnx
-from rich.progress import Progress
 
 from arli.checkpoint import atomic_write_bytes
 from arli.nn import MLP
@@ -243,15 +242,16 @@ def train_bc(
     obs_d, chunks_d, mask_d = jnp.asarray(obs), jnp.asarray(chunks), jnp.asarray(mask)
 
     history: list[float] = []
-    with Progress(disable=not progress, transient=False) as bar:
-        task = bar.add_task("train/bc", total=epochs)
+    from arli.progress import track
+
+    with track("train/bc", epochs, enabled=progress) as bar:
         for epoch in range(epochs):
             params, opt_state, loss = _bc_epoch(
                 graphdef, params, opt_state, obs_d, chunks_d, mask_d, shuffle_rng, loss_rng, epoch,
                 lr=lr, bs=bs,
             )
             history.append(float(loss))
-            bar.update(task, advance=1, description=f"train/bc loss={history[-1]:.4f}")
+            bar.update(advance=1, info=f"loss={history[-1]:.4f}")
     return nnx.merge(graphdef, params), history
 
 

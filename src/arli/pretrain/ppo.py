@@ -298,7 +298,7 @@ def train_ppo(
     on with other coefficients. Its architecture must match `config`'s.
     """
     from arli import checkpoint
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+    from arli.progress import track
 
     rng = jax.random.PRNGKey(seed)
     model = ActorCritic(env.obs_dim, env.action_dim, config, rngs=nnx.Rngs(jax.random.fold_in(rng, 0)))
@@ -340,10 +340,8 @@ def train_ppo(
     t0 = time.perf_counter()
     iteration = jax.jit(make_iteration(env, config, graphdef, tx), donate_argnums=0).lower(runner).compile()
     compile_s = time.perf_counter() - t0
-    columns = [TextColumn("[bold]PPO"), BarColumn(), TextColumn("{task.completed}/{task.total} it"),
-               TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TimeRemainingColumn()]
-    with Progress(*columns, disable=not progress) as bar:
-        task = bar.add_task("ppo", total=config.num_iterations, completed=start, info=f"compiled in {compile_s:.0f}s")
+    with track("ppo", config.num_iterations, completed=start, enabled=progress) as bar:
+        bar.update(info=f"compiled in {compile_s:.0f}s")
         for it in range(start, config.num_iterations):
             t = time.perf_counter()
             runner, metrics = iteration(runner)
@@ -356,7 +354,7 @@ def train_ppo(
                 history.setdefault(k, []).append(v)
             if log_fn is not None:
                 log_fn(row)
-            bar.update(task, advance=1, info=(
+            bar.update(advance=1, info=(
                 f"steps {row['env_steps'] / 1e6:.2f}M  solve {row['train/solve_rate']:.2f}  "
                 f"ret {row['train/episode_return']:.3f}  {row['train/steps_per_s']:.0f} st/s"
             ))

@@ -1,0 +1,339 @@
+"""The host engine: asynchronous chunked execution driven tick by tick (DESIGN.md sections 2 and 8).
+
+`Engine` keeps one episode's chunks and what is committed for each absolute step, and asks
+`arli.schedule` every timing question: what plays at tick t (`source_at`), when the backbone
+starts (`backbone_obs_step`), when pi_rl is called (`rl_obs_step`), which steps are committed when a
+chunk is decided (from `chunk_ready_step` through the next chunk's `intermediate_steps`), what the
+intermediate actions are and what RTC inpaints (`rtc_target`). It has no timing logic of its own,
+so the same code runs under two clocks:
+
+- `StepClock` (here): each tick is one step of an arli `Env` (JAX or not), inference is instantaneous
+  in steps, and with the simulator's keys it reproduces `arli.rollout.simulate.run_cycle`'s latent
+  transitions (tests/test_runtime_engine.py);
+- the wall clock (`arli.runtime.realtime`): a control loop plays what is committed while a worker
+  thread runs encode / pi_rl / denoise; a late chunk leaves steps uncommitted, which `action` fills
+  with the newest chunk's remainder by absolute time and then the hold action, counting the miss.
+
+Key protocol (the simulator's, so a step-clock run can be driven with identical keys): one key per
+decision cycle, split as `k_pro, k_w, k_steps, k_reset = split(key, 4)`; the prologue's steps (before
+an episode's first decision) use `split(k_pro, n_pro)`, the k-th step after decision j uses
+`split(k_steps, cycle_length)[k]`, pi_rl samples with `k_w`, and an episode that ends in the cycle is
+reset with `k_reset`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import threading
+import time
+from collections import defaultdict
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from arli import schedule
+from arli.agents import dsrl, sac
+from arli.config import ConfigError
+from arli.envs.base import Env
+from arli.policies import rtc
+from arli.rollout import simulate as sim
+from arli.runtime.protocol import BasePolicy
+
+STAGES = ("encode", "pi_rl", "denoise")
+
+
+@dataclasses.dataclass(frozen=True)
+class Played:
+    """What was executed at one tick and where it came from."""
+
+    t: int
+    """Absolute step of the episode."""
+    action: np.ndarray
+    """The executed action `[A]`."""
+    source: schedule.Source
+    """What the schedule says plays at t."""
+    how: str
+    """`committed` (as scheduled), `fallback` (the newest chunk's remainder: the scheduled chunk is
+    late) or `hold` (late and nothing left to play)."""
+
+
+def make_pi_rl(spec: sim.RolloutSpec, act_mode: sim.ActMode, action_dim: int) -> Callable:
+    """Jitted `pi(agent, s_rl, key) -> w` for an act mode (the simulator's choices of w)."""
+    H = spec.timing.H
+
+    def pi(agent, s_rl, key):
+        if act_mode == "policy":
+            return sac.sample_actions(agent, s_rl, key)
+        if act_mode == "mean":
+            return sac.sample_actions(agent, s_rl, key, deterministic=True)
+        if act_mode == "warmup":
+            return dsrl.sample_warmup_noise(key, spec.noise, H, action_dim, spec.b_w)
+        if act_mode == "base":
+            return dsrl.sample_base_noise(key, spec.noise, H, action_dim)
+        raise ConfigError(f"act_mode must be policy|mean|warmup|base, got {act_mode!r}")
+
+    return jax.jit(pi)
+
+
+def cycle_keys(key: jax.Array, n_prologue: int, L: int) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """(prologue step keys [n], k_w, step keys [L], k_reset) of one cycle key (module docstring)."""
+    k_pro, k_w, k_steps, k_reset = jax.random.split(key, 4)
+    pro = jax.random.split(k_pro, n_prologue) if n_prologue else None
+    return pro, k_w, jax.random.split(k_steps, L), k_reset
+
+
+def latent_reward(spec: sim.RolloutSpec, discount: np.float32, success: bool, ended: bool, truncated: bool,
+                  reward_sum: np.float32) -> tuple[np.float32, np.float32]:
+    """(reward, mask) of one chunk transition (DESIGN.md section 2): dsrl -1 per chunk, 0 on success,
+    -1/(1-gamma^L) at a failure terminal; or the summed env reward. Mask 0 at a true terminal."""
+    failed = ended and not success and not truncated
+    if spec.reward == "dsrl":
+        r = np.float32(0.0) if success else (np.float32(-1.0) / (np.float32(1.0) - discount) if failed else np.float32(-1.0))
+    else:
+        r = np.float32(reward_sum)
+    return np.float32(r), np.float32(0.0 if ended and not truncated else 1.0)
+
+
+class Engine:
+    """One episode of asynchronous chunked execution: chunks, commitments, decisions (module docstring).
+
+    Thread-safe: the wall clock's control loop (`action`) and inference worker (`prepare`,
+    `commit`) share it; the numerics (`encode`, `choose_w`, `denoise`) run outside the lock.
+    """
+
+    def __init__(self, spec: sim.RolloutSpec, backend: BasePolicy, agent: sac.SACAgent | None = None,
+                 act_mode: sim.ActMode = "base", rtc_scale: float = 1.0):
+        if spec.residual:
+            raise ConfigError("the host engine runs noise-space methods (DSRL/ARLI); residual RL runs in the simulator only")
+        m = backend.metadata
+        if m.H != spec.timing.H or m.noise_shape != (m.H, m.action_dim):
+            raise ConfigError(
+                f"base policy has H={m.H}, noise {m.noise_shape} but the rollout spec has H={spec.timing.H}; "
+                f"set --timing.H {m.H}"
+            )
+        if act_mode in ("policy", "mean") and agent is None:
+            raise ConfigError(f"act_mode={act_mode!r} needs a trained agent; use 'base' or 'warmup' without one")
+        self.spec, self.timing, self.backend, self.agent = spec, spec.timing, backend, agent
+        self.A = m.action_dim
+        self._pi = make_pi_rl(spec, act_mode, self.A)
+        self._rl_state = jax.jit(functools.partial(sim.rl_state, spec))
+        T = self.timing
+        self._prefix = None
+        if spec.rtc is not None:
+            self._prefix = np.asarray(rtc.prefix_weights(T.H, T.d, T.e, spec.rtc.schedule, spec.rtc.end), np.float32)
+            self._prefix = self._prefix * np.float32(rtc_scale)
+        self.latency_ms: dict[str, list[float]] = defaultdict(list)
+        self._lock = threading.RLock()
+        self.start_episode(np.zeros(self.A, np.float32))
+
+    # ---- episode state ---------------------------------------------------------------------
+    def start_episode(self, hold: np.ndarray) -> None:
+        """A new episode at step 0: commit what plays before the first chunk (the hold, if any)."""
+        with self._lock:
+            self.chunks: dict[int, np.ndarray] = {}
+            self.committed: dict[int, np.ndarray] = {}
+            self.misses: set[int] = set()
+            self.played_to = -1  # the last step whose action was handed out
+            hold = np.asarray(hold, np.float32)
+            for t in schedule.intermediate_steps(self.timing, 0):
+                self._commit_step(t, hold)
+
+    def _commit_step(self, t: int, hold: np.ndarray) -> None:
+        src = schedule.source_at(self.timing, t)
+        if t in self.committed or t <= self.played_to:
+            return  # what is committed stays committed; the past is not rewritten
+        if src.kind == "hold":
+            self.committed[t] = hold
+        elif src.chunk in self.chunks:
+            self.committed[t] = self.chunks[src.chunk][src.index]
+
+    def commit(self, j: int, chunk: np.ndarray, hold: np.ndarray) -> None:
+        """Chunk j is decided: commit the steps from its first executed one through the next chunk's
+        intermediate steps (holds are taken at this moment). Steps already played are left alone."""
+        chunk = np.asarray(chunk, np.float32)
+        assert chunk.shape == (self.timing.H, self.A), chunk.shape
+        with self._lock:
+            self.chunks[j] = chunk
+            stop = schedule.intermediate_steps(self.timing, j + 1).stop
+            hold = np.asarray(hold, np.float32)
+            for t in range(schedule.chunk_ready_step(self.timing, j), stop):
+                self._commit_step(t, hold)
+
+    def _fallback(self, t: int, hold: np.ndarray) -> tuple[np.ndarray, str]:
+        """An uncommitted step: the newest chunk's action for absolute step t if it reaches that far,
+        else the hold action."""
+        for c in sorted(self.chunks, reverse=True):
+            i = t - schedule.chunk_step(self.timing, c, 0)
+            if 0 <= i < self.timing.H:
+                return self.chunks[c][i], "fallback"
+        return np.asarray(hold, np.float32), "hold"
+
+    def action(self, t: int, hold: np.ndarray) -> Played:
+        """The action of tick t: what is committed, else (a late chunk) the fallback; the miss is
+        counted once per late chunk."""
+        src = schedule.source_at(self.timing, t)
+        with self._lock:
+            if t in self.committed:
+                a, how = self.committed[t], "committed"
+            else:
+                a, how = self._fallback(t, hold)
+                if src.kind == "chunk":
+                    self.misses.add(src.chunk)
+                self.committed[t] = a
+            self.played_to = max(self.played_to, t)
+            return Played(t, a, src, how)
+
+    def prepare(self, j: int, hold: np.ndarray) -> tuple[np.ndarray, rtc.Guidance | None]:
+        """At chunk j's inference: its intermediate actions `[d, A]` (zeros where none exist, as before
+        a zero-latency first chunk) and its RTC guidance. Intermediate steps left uncommitted by a
+        late chunk are committed now to their fallback, so s_rl says what will really play."""
+        T = self.timing
+        with self._lock:
+            inter = np.zeros((T.d, self.A), np.float32)
+            for k, t in enumerate(schedule.intermediate_steps(T, j)):
+                if t not in self.committed:
+                    self.committed[t] = self._fallback(t, hold)[0]
+                inter[k] = self.committed[t]
+            if self._prefix is None:
+                return inter, None
+            target = np.zeros((T.H, self.A), np.float32)
+            valid = np.zeros(T.H, np.float32)
+            for i, src in enumerate(schedule.rtc_target(T, j)):
+                t = schedule.chunk_step(T, j, i)
+                if src is None:
+                    continue
+                if t in self.committed:
+                    target[i], valid[i] = self.committed[t], 1.0
+                elif src.kind == "chunk" and src.chunk in self.chunks:
+                    target[i], valid[i] = self.chunks[src.chunk][src.index], 1.0
+            return inter, rtc.Guidance(target=target, weights=self._prefix * valid, beta=self.spec.rtc.beta)
+
+    # ---- numerics (outside the lock) -------------------------------------------------------
+    def _timed(self, stage: str, fn, *args):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(fn(*args))
+        self.latency_ms[stage].append((time.perf_counter() - t0) * 1000.0)
+        return out
+
+    def encode(self, obs: Any) -> Any:
+        """Backbone context of `s_{S_j}` (timed as `encode`)."""
+        return self._timed("encode", self.backend.encode, obs)
+
+    def rl_state(self, obs_b: Any, intermediate: np.ndarray, obs_rl: Any) -> jax.Array:
+        """s_rl = (s_{S_j}, a_{S_j:S_j+d}, s_rl_obs) in the spec's variant (the simulator's function)."""
+        return self._rl_state(jnp.asarray(obs_b), jnp.asarray(intermediate), jnp.asarray(obs_rl))
+
+    def choose_w(self, s_rl: jax.Array, key: jax.Array) -> jax.Array:
+        """pi_rl's noise w `[w_dim]` (timed as `pi_rl`)."""
+        return self._timed("pi_rl", self._pi, self.agent, s_rl, key)
+
+    def denoise(self, context: Any, w: jax.Array, guidance: rtc.Guidance | None) -> np.ndarray:
+        """The chunk `[H, A]` from w (expanded to `[H, A]` noise), RTC-guided if given (timed as `denoise`)."""
+        noise = np.asarray(dsrl.to_chunk_noise(jnp.asarray(w), self.spec.noise, self.timing.H, self.A), np.float32)
+        return self._timed("denoise", self.backend.denoise, context, noise, guidance)
+
+
+@dataclasses.dataclass
+class CycleOut:
+    """What one step-clock cycle produced."""
+
+    transition: dict | None
+    """The latent transition (s_rl, w, r, mask, discount, s_rl'), or None if the episode ended
+    before its decision."""
+    executed: list[Played]
+    """Every tick of the cycle (the prologue's included)."""
+    episode_over: bool
+    """The episode ended in this cycle (the env was reset)."""
+    success: bool
+    """The task was solved in this cycle."""
+
+
+class StepClock:
+    """The engine against an arli `Env`, one tick per env step (module docstring). Each `cycle(key)`
+    runs from one decision to the next with the simulator's key protocol."""
+
+    def __init__(self, env: Env, engine: Engine, key: jax.Array):
+        self.env, self.engine, self.T = env, engine, engine.timing
+        self._step = jax.jit(env.step)
+        self._reset = jax.jit(env.reset)
+        self._hold = jax.jit(env.hold_action)
+        self._new_episode(key)
+
+    def _new_episode(self, key: jax.Array) -> None:
+        self.state, obs = self._reset(key)
+        self.t, self.j = 0, 0  # episode step; next decision
+        self.obs: dict[int, Any] = {0: obs}  # s_t of the steps observed so far
+        self.contexts: dict[int, Any] = {}
+        self.engine.start_episode(np.asarray(self._hold(self.state)))
+
+    def _tick(self, key: jax.Array) -> tuple[Played, dict]:
+        """Encode if the schedule says the backbone starts now, then execute tick t."""
+        T, t = self.T, self.t
+        nxt = len(self.contexts)
+        if schedule.backbone_obs_step(T, nxt) == t:
+            self.contexts[nxt] = self.engine.encode(self.obs[t])
+        played = self.engine.action(t, np.asarray(self._hold(self.state)))
+        assert played.how == "committed", f"step clock: step {t} has nothing committed ({played.source})"
+        self.state, obs, r, done, info = self._step(self.state, jnp.asarray(played.action), key)
+        self.t += 1
+        self.obs[self.t] = obs
+        return played, dict(reward=r, done=bool(done), success=bool(info["success"]), truncated=bool(info["truncated"]))
+
+    def _s_rl(self, j: int, obs_rl: Any, hold: np.ndarray) -> jax.Array:
+        b = schedule.backbone_obs_step(self.T, j)
+        inter, _ = self.engine.prepare(j, hold)
+        return self.engine.rl_state(self.obs.get(b, obs_rl), inter, obs_rl)
+
+    def cycle(self, key: jax.Array) -> CycleOut:
+        """One decision cycle (with the prologue first at an episode start)."""
+        T, eng = self.T, self.engine
+        d0 = schedule.decision_step(T, self.j)
+        pro_keys, k_w, step_keys, k_reset = cycle_keys(key, d0 - self.t if self.j == 0 else 0, T.cycle_length)
+        executed, ended = [], False
+        k = 0
+        while self.j == 0 and self.t < d0:  # the prologue: committed holds before the first decision
+            played, out = self._tick(pro_keys[k])
+            executed.append(played)
+            k += 1
+            if out["done"]:
+                self._new_episode(k_reset)
+                return CycleOut(None, executed, True, out["success"])
+        j = self.j
+        if schedule.backbone_obs_step(T, j) == self.t and j not in self.contexts:
+            self.contexts[j] = eng.encode(self.obs[self.t])
+        assert schedule.rl_obs_step(T, j) == self.t, (j, self.t)
+        hold = np.asarray(self._hold(self.state))
+        inter, guidance = eng.prepare(j, hold)
+        s_rl = eng.rl_state(self.obs[schedule.backbone_obs_step(T, j)], inter, self.obs[self.t])
+        w = eng.choose_w(s_rl, k_w)
+        eng.commit(j, eng.denoise(self.contexts[j], w, guidance), hold)
+        self.j += 1
+        stop = schedule.decision_step(T, j + 1)
+        steps = stop - self.t
+        rewards, success, truncated = [], False, False
+        for k in range(steps):
+            played, out = self._tick(step_keys[k])
+            executed.append(played)
+            rewards.append(out["reward"])
+            success |= out["success"]
+            truncated |= out["truncated"]
+            if out["done"]:
+                ended = True
+                break
+        obs_end = self.obs[self.t]
+        s_rl_next = self._s_rl(j + 1, obs_end, hold)  # frozen final observation where the episode ended
+        discount = np.float32(self.spec_gamma ** steps)
+        reward, mask = latent_reward(eng.spec, discount, success, ended, truncated,
+                                     np.sum(np.asarray(rewards, np.float32), dtype=np.float32))
+        trans = sim.make_transition(obs=np.asarray(s_rl), actions=np.asarray(w), rewards=reward, masks=mask,
+                                    discounts=discount, next_obs=np.asarray(s_rl_next))
+        if ended:
+            self._new_episode(k_reset)
+        return CycleOut(trans, executed, ended, success)
+
+    @property
+    def spec_gamma(self) -> float:
+        return self.engine.spec.gamma
