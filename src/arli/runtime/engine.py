@@ -251,15 +251,19 @@ class CycleOut:
     """The task was solved in this cycle."""
 
 
+@functools.lru_cache(maxsize=16)
+def env_programs(env: Env) -> tuple[Callable, Callable, Callable]:
+    """Jitted (step, reset, hold_action) of an env, compiled once per env (envs are hashable)."""
+    return jax.jit(env.step), jax.jit(env.reset), jax.jit(env.hold_action)
+
+
 class StepClock:
     """The engine against an arli `Env`, one tick per env step (module docstring). Each `cycle(key)`
     runs from one decision to the next with the simulator's key protocol."""
 
     def __init__(self, env: Env, engine: Engine, key: jax.Array):
         self.env, self.engine, self.T = env, engine, engine.timing
-        self._step = jax.jit(env.step)
-        self._reset = jax.jit(env.reset)
-        self._hold = jax.jit(env.hold_action)
+        self._step, self._reset, self._hold = env_programs(env)
         self._new_episode(key)
 
     def _new_episode(self, key: jax.Array) -> None:
