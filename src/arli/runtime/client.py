@@ -1,0 +1,134 @@
+"""Client of `arli.runtime.server` (and of any openpi-style policy server for plain `infer`).
+
+`PolicyClient` is a synchronous websocket connection: the metadata message is read on connect,
+then `infer(obs)` / `encode(obs)` / `denoise(context, w, guidance)` each send one msgpack request
+and wait for its reply (an error reply raises `ServerError`). `RemoteBackend` puts it behind the
+runtime's base-policy protocol, so the engine runs the same against a policy in this process or in
+another one.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import time
+from typing import Any
+
+import numpy as np
+import websockets
+import websockets.sync.client as ws_client
+
+from arli.policies import rtc
+from arli.runtime import wire
+from arli.runtime.protocol import PolicyMetadata
+
+
+class ServerError(RuntimeError):
+    """The server answered a request with an error reply."""
+
+    def __init__(self, kind: str, message: str, server_timing: dict | None = None):
+        super().__init__(f"policy server error ({kind}): {message}")
+        self.kind, self.message, self.server_timing = kind, message, server_timing or {}
+
+
+class PolicyClient:
+    """One connection to a policy server (module docstring)."""
+
+    def __init__(self, host: str = "127.0.0.1", port: int = 8000, timeout_s: float = 30.0, connect_timeout_s: float = 10.0):
+        self.uri = host if host.startswith("ws") else f"ws://{host}:{port}"
+        self.timeout_s = timeout_s
+        self._stack = contextlib.ExitStack()
+        deadline = time.monotonic() + connect_timeout_s
+        while True:
+            try:
+                conn = ws_client.connect(self.uri, compression=None, max_size=None, open_timeout=connect_timeout_s)
+                self._ws = self._stack.enter_context(conn)
+                break
+            except (ConnectionRefusedError, OSError) as err:
+                if time.monotonic() > deadline:
+                    raise ConnectionError(f"no policy server at {self.uri} after {connect_timeout_s} s ({err}); "
+                                          "start one with `arli serve`") from err
+                time.sleep(0.2)
+        first = self._ws.recv(timeout=timeout_s)
+        if isinstance(first, str):
+            raise ConnectionError(f"{self.uri} sent text before its metadata: {first[:200]}")
+        self.server_metadata: dict = wire.unpack(first)
+        self.metadata = PolicyMetadata.from_dict(self.server_metadata)
+        self.last_timing: dict = {}
+
+    def call(self, request: dict) -> dict:
+        """Send one request, return its reply (ServerError on an error reply)."""
+        self._ws.send(wire.pack(request))
+        reply = self._ws.recv(timeout=self.timeout_s)
+        if isinstance(reply, str):
+            try:
+                err = json.loads(reply)
+            except json.JSONDecodeError:
+                raise ServerError("text", reply) from None
+            raise ServerError(err.get("error", "unknown"), err.get("message", reply), err.get("server_timing"))
+        out = wire.unpack(reply)
+        self.last_timing = out.get("server_timing", {})
+        return out
+
+    @staticmethod
+    def _rtc_fields(guidance: rtc.Guidance | None) -> dict:
+        if guidance is None:
+            return {}
+        return {"rtc_target": np.asarray(guidance.target, np.float32), "rtc_weights": np.asarray(guidance.weights, np.float32),
+                "rtc_beta": float(guidance.beta)}
+
+    def infer(self, obs: Any, noise: np.ndarray | None = None, guidance: rtc.Guidance | None = None) -> dict:
+        """openpi's `infer`: `{"actions": [H, A], "server_timing": ...}` (noise drawn by the server if None)."""
+        req = {"obs": np.asarray(obs)} | self._rtc_fields(guidance)
+        if noise is not None:
+            req["noise"] = np.asarray(noise, np.float32)
+        return self.call(req)
+
+    def encode(self, obs: Any) -> int:
+        """Run the backbone on the server; returns the context's handle."""
+        return int(self.call({"method": "encode", "obs": np.asarray(obs)})["context"])
+
+    def denoise(self, context: int, noise: np.ndarray, guidance: rtc.Guidance | None = None, release: bool = True) -> np.ndarray:
+        """The chunk `[H, A]` from a held context (dropped after use unless `release=False`)."""
+        req = {"method": "denoise", "context": int(context), "noise": np.asarray(noise, np.float32), "release": release}
+        return np.asarray(self.call(req | self._rtc_fields(guidance))["actions"], np.float32)
+
+    def free(self, context: int) -> bool:
+        """Drop a held context; False if it was not held."""
+        return bool(self.call({"method": "free", "context": int(context)})["freed"])
+
+    def close(self) -> None:
+        """Close the connection (the server frees this client's contexts)."""
+        try:
+            self._stack.close()
+        except websockets.WebSocketException:
+            pass
+
+    def __enter__(self) -> PolicyClient:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class RemoteBackend:
+    """The base-policy protocol over a `PolicyClient`: contexts stay on the server."""
+
+    def __init__(self, client: PolicyClient):
+        self.client, self.metadata = client, client.metadata
+
+    def encode(self, obs: np.ndarray) -> int:
+        """Backbone on the server -> context handle."""
+        return self.client.encode(obs)
+
+    def denoise(self, context: int, w: np.ndarray, guidance: rtc.Guidance | None = None) -> np.ndarray:
+        """Action expert on the server -> chunk `[H, A]`."""
+        return self.client.denoise(context, w, guidance)
+
+    def warmup(self, beta: float | None = None) -> None:
+        """One round trip of every call (the server compiles on its first ones)."""
+        m = self.metadata
+        ctx = self.encode(np.zeros(m.obs_shape, m.obs_dtype))
+        g = None if beta is None else rtc.Guidance(np.zeros(m.chunk_shape, np.float32), np.zeros(m.H, np.float32), beta)
+        self.client.denoise(ctx, np.zeros(m.noise_shape, np.float32), g, release=False)
+        self.denoise(ctx, np.zeros(m.noise_shape, np.float32))
