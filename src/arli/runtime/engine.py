@@ -126,6 +126,8 @@ class Engine:
             self._prefix = np.asarray(rtc.prefix_weights(T.H, T.d, T.e, spec.rtc.schedule, spec.rtc.end), np.float32)
             self._prefix = self._prefix * np.float32(rtc_scale)
         self.latency_ms: dict[str, list[float]] = defaultdict(list)
+        self.counts = {"deadline_misses": 0, "fallback_ticks": 0, "hold_ticks": 0}  # over all episodes
+        self.episode = -1
         self._lock = threading.RLock()
         self.start_episode(np.zeros(self.A, np.float32))
 
@@ -133,6 +135,7 @@ class Engine:
     def start_episode(self, hold: np.ndarray) -> None:
         """A new episode at step 0: commit what plays before the first chunk (the hold, if any)."""
         with self._lock:
+            self.episode += 1
             self.chunks: dict[int, np.ndarray] = {}
             self.committed: dict[int, np.ndarray] = {}
             self.misses: set[int] = set()
@@ -150,17 +153,21 @@ class Engine:
         elif src.chunk in self.chunks:
             self.committed[t] = self.chunks[src.chunk][src.index]
 
-    def commit(self, j: int, chunk: np.ndarray, hold: np.ndarray) -> None:
+    def commit(self, j: int, chunk: np.ndarray, hold: np.ndarray, episode: int | None = None) -> bool:
         """Chunk j is decided: commit the steps from its first executed one through the next chunk's
-        intermediate steps (holds are taken at this moment). Steps already played are left alone."""
+        intermediate steps (holds are taken at this moment). Steps already played are left alone; a
+        chunk of another `episode` than the current one is dropped (returns False)."""
         chunk = np.asarray(chunk, np.float32)
         assert chunk.shape == (self.timing.H, self.A), chunk.shape
         with self._lock:
+            if episode is not None and episode != self.episode:
+                return False
             self.chunks[j] = chunk
             stop = schedule.intermediate_steps(self.timing, j + 1).stop
             hold = np.asarray(hold, np.float32)
             for t in range(schedule.chunk_ready_step(self.timing, j), stop):
                 self._commit_step(t, hold)
+            return True
 
     def _fallback(self, t: int, hold: np.ndarray) -> tuple[np.ndarray, str]:
         """An uncommitted step: the newest chunk's action for absolute step t if it reaches that far,
@@ -180,8 +187,10 @@ class Engine:
                 a, how = self.committed[t], "committed"
             else:
                 a, how = self._fallback(t, hold)
-                if src.kind == "chunk":
+                if src.kind == "chunk" and src.chunk not in self.misses:
                     self.misses.add(src.chunk)
+                    self.counts["deadline_misses"] += 1
+                self.counts["fallback_ticks" if how == "fallback" else "hold_ticks"] += 1
                 self.committed[t] = a
             self.played_to = max(self.played_to, t)
             return Played(t, a, src, how)

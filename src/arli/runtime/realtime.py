@@ -1,0 +1,417 @@
+"""Wall-clock execution: the host engine under a real clock against a robot (DESIGN.md section 8).
+
+Two threads share one `Engine`:
+
+- the control loop ticks at a fixed rate (50 Hz default; 60 and others supported): it reads the
+  robot's latest observation `s_t`, plays the engine's action for tick t (what is committed, else the
+  newest chunk's remainder by absolute time, else the hold action: a late chunk never stalls the
+  robot) and signals the tick;
+- the inference worker waits for the tick at which `arli.schedule` starts chunk j's backbone
+  (`backbone_obs_step`), encodes `s_{S_j}`, waits for `rl_obs_step` (the last moment that still
+  meets the deadline: `d_rl` ticks before the chunk is played), calls pi_rl on the freshest
+  observation, denoises (RTC-guided when enabled) and commits the chunk. A worker that falls behind
+  skips to the newest chunk whose backbone should already have started; every chunk not ready at
+  its first tick is a deadline miss.
+
+`d` and `d_rl` are measured, not assumed (`calibrate`): after a warm-up that compiles every program,
+the worker runs the stages while the control loop ticks, and counts the control ticks each consumes
+(a result that arrives after tick k was played is first used at tick k + 1). `d_rl` is a percentile
+of the ticks pi_rl + denoise consume plus a margin, `d` the same for encode + pi_rl + denoise.
+
+The report (`run(...)`) holds tick jitter, deadline misses, per-stage latency percentiles, the
+delays used, the ticks consumed, and the largest action change between consecutive ticks at chunk
+boundaries versus within a chunk. A zero-latency first chunk does not exist on a real clock: the
+wall clock runs `first_chunk="hold"`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+import threading
+import time
+from typing import Any
+
+import jax
+import numpy as np
+
+from arli import schedule
+from arli.agents import sac
+from arli.config import ConfigError, Timing
+from arli.rollout import simulate as sim
+from arli.runtime.engine import STAGES, Engine, latent_reward
+from arli.runtime.protocol import BasePolicy
+from arli.runtime.robot import Observation, Robot
+
+
+COUNTERS = ("robot/steps", "robot/stale_steps", "robot/dropped_commands", "robot/overruns")
+
+
+@dataclasses.dataclass(frozen=True)
+class RealtimeConfig:
+    """How the wall-clock runtime runs and measures its delays."""
+
+    rate_hz: float = 50.0
+    """Control rate in Hz (50 default, 60 supported)."""
+    duration_s: float = 10.0
+    """Wall-clock length of the run after calibration, in seconds."""
+    d: int | None = None
+    """Inference delay in control ticks; None measures it (`calibrate`). Set it to the d a trained
+    pi_rl expects; a measurement above it is reported as a warning."""
+    d_rl: int | None = None
+    """Ticks between calling pi_rl and the chunk being played; None measures it."""
+    calibration_calls: int = 20
+    """Inference calls timed (after the warm-up) to derive d and d_rl."""
+    warmup_calls: int = 3
+    """Calls run at the wall clock before timing starts (first-call effects beyond compilation)."""
+    percentile: float = 99.0
+    """Percentile of the ticks consumed that d and d_rl cover."""
+    margin_ticks: int = 1
+    """Ticks added to the measured percentiles."""
+    seed: int = 0
+    """Seed of pi_rl's sampling keys."""
+    switch_interval_ms: float = 1.0
+    """Python's thread switch interval during the run (its default 5 ms delays the control loop
+    whenever the worker holds the interpreter); restored afterwards."""
+
+    def __post_init__(self):
+        if not 1.0 <= self.rate_hz <= 1000.0:
+            raise ConfigError(f"rate_hz must be in [1, 1000], got {self.rate_hz}")
+        if self.duration_s <= 0 or self.calibration_calls < 1 or self.margin_ticks < 0 or self.warmup_calls < 0:
+            raise ConfigError("need duration_s > 0, calibration_calls >= 1, warmup_calls >= 0 and margin_ticks >= 0")
+        if not 0 < self.percentile <= 100:
+            raise ConfigError(f"percentile must be in (0, 100], got {self.percentile}")
+        if (self.d is None) != (self.d_rl is None):
+            raise ConfigError("set both d and d_rl, or neither (both measured)")
+
+    @property
+    def period_s(self) -> float:
+        """Control period in seconds."""
+        return 1.0 / self.rate_hz
+
+
+def ticks_consumed(last_tick_at_start: int, last_tick_at_end: int) -> int:
+    """Control ticks a computation consumes: started after tick k0 was played and finished after
+    tick k1 was played, its result is first used at tick k1 + 1, so k1 + 1 - k0 ticks."""
+    return last_tick_at_end + 1 - last_tick_at_start
+
+
+def derive_delays(total_ticks, rl_ticks, percentile: float, margin: int) -> tuple[int, int]:
+    """(d, d_rl) from the ticks consumed by encode + pi_rl + denoise and by pi_rl + denoise: each a
+    percentile of what was observed plus `margin` ticks, d >= d_rl."""
+    p = lambda x: int(np.percentile(np.asarray(x), percentile, method="higher"))
+    d_rl = p(rl_ticks) + margin
+    return max(d_rl, p(total_ticks) + margin), d_rl
+
+
+def realtime_timing(base: Timing, d: int, d_rl: int, rate_hz: float) -> Timing:
+    """The base timing with measured delays, or a ConfigError that says what to change."""
+    if base.first_chunk != "hold":
+        raise ConfigError("the wall clock has no zero-latency first chunk (a chunk takes real time); use first_chunk='hold'")
+    try:
+        return dataclasses.replace(base, d=d, d_rl=d_rl)
+    except ConfigError as err:
+        raise ConfigError(f"measured d={d}, d_rl={d_rl} at {rate_hz:g} Hz do not fit H={base.H}, e={base.e}: {err}. "
+                          "Lower the control rate, raise e (and H), speed up inference or lower margin_ticks") from err
+
+
+def percentiles(x, qs=(50, 95, 99)) -> dict[str, float]:
+    """{"p50": ..., ...} of a sample (NaN when empty)."""
+    a = np.asarray(x, float)
+    return {f"p{q:g}": (float(np.percentile(a, q)) if a.size else float("nan")) for q in qs}
+
+
+class TickClock:
+    """The control loop's progress, which the worker waits on."""
+
+    def __init__(self):
+        self._cv = threading.Condition()
+        self.g = -1  # ticks played in the run
+        self.t = -1  # the episode step played last
+        self.episode = 0
+        self.stop = False
+
+    def advance(self, episode: int, t: int) -> None:
+        with self._cv:
+            self.g, self.t, self.episode = self.g + 1, t, episode
+            self._cv.notify_all()
+
+    def halt(self) -> None:
+        with self._cv:
+            self.stop = True
+            self._cv.notify_all()
+
+    def wait_for(self, episode: int, t: int) -> bool:
+        """Wait until step t of `episode` was played; False if the episode changed or the run stops."""
+        with self._cv:
+            while not self.stop and self.episode == episode and self.t < t:
+                self._cv.wait(0.5)
+            return not self.stop and self.episode == episode
+
+    def wait_next(self) -> int:
+        """Wait for the next tick; returns the run's tick count then."""
+        with self._cv:
+            g = self.g
+            while not self.stop and self.g == g:
+                self._cv.wait(0.5)
+            return self.g
+
+
+class Runtime:
+    """The control loop and the inference worker of one run (module docstring)."""
+
+    def __init__(self, robot: Robot, engine: Engine, config: RealtimeConfig):
+        self.robot, self.engine, self.config, self.T = robot, engine, config, engine.timing
+        self.clock = TickClock()
+        self.history: dict[int, np.ndarray] = {}
+        self.played: list[tuple[int, int, Any]] = []  # (episode, tick, Played)
+        self.jitter_ms: list[float] = []
+        self.stale_obs = 0
+        self.decisions: list[dict] = []
+        self.skipped = 0
+        self.episodes: list[dict] = []
+        self.worker_error: BaseException | None = None
+        self._root = jax.random.PRNGKey(config.seed)
+        self._n_decisions = 0
+        self._lock = threading.Lock()
+
+    # ---- inference worker ----------------------------------------------------------------------
+    def _worker(self) -> None:
+        try:
+            self._work()
+        except BaseException as err:  # the control loop holds the robot and the run reports it
+            self.worker_error = err
+            self.clock.halt()
+
+    def _work(self) -> None:
+        T, eng, clock = self.T, self.engine, self.clock
+        episode, j = -1, 0
+        while not clock.stop:
+            if clock.episode != episode:
+                episode, j = clock.episode, 0
+            if not clock.wait_for(episode, schedule.backbone_obs_step(T, j)):
+                continue
+            while schedule.backbone_obs_step(T, j + 1) <= clock.t:  # behind: take the newest due chunk
+                j, self.skipped = j + 1, self.skipped + 1
+            s_b = schedule.backbone_obs_step(T, j)
+            obs_b = self.history[s_b]
+            ctx = eng.encode(obs_b)
+            if not clock.wait_for(episode, schedule.rl_obs_step(T, j)):
+                continue
+            t_rl = clock.t  # the freshest observation
+            inter, guidance = eng.prepare(j, self.robot.hold())
+            s_rl = eng.rl_state(obs_b, inter, self.history[t_rl])
+            self._n_decisions += 1
+            w = eng.choose_w(s_rl, jax.random.fold_in(self._root, self._n_decisions))
+            chunk = eng.denoise(ctx, w, guidance)
+            if eng.commit(j, chunk, self.robot.hold(), episode=episode):
+                ready = clock.t + 1
+                with self._lock:
+                    self.decisions.append(dict(episode=episode, j=j, backbone_step=s_b, rl_step=t_rl, ready_step=ready,
+                                               due_step=schedule.chunk_ready_step(T, j), s_rl=np.asarray(s_rl),
+                                               w=np.asarray(w)))
+            j += 1
+
+    # ---- control loop --------------------------------------------------------------------------
+    def _new_episode(self) -> Observation:
+        o = self.robot.reset()
+        self.engine.start_episode(self.robot.hold())
+        self.history = {}
+        return o
+
+    def _control(self, origin: float, g_start: int, n_ticks: int, play_engine: bool = True) -> int:
+        """Ticks `g_start .. g_start + n_ticks - 1` of the robot's clock (tick g at origin + g P);
+        returns the next tick. Without `play_engine` the robot holds (calibration)."""
+        P, eng = self.config.period_s, self.engine
+        t, episode, prev_step = 0, self.clock.episode, 0
+        keep = self.T.H + self.T.d + 2 * self.T.cycle_length  # observations the worker may still ask for
+        for g in range(g_start, g_start + n_ticks):
+            target = origin + g * P
+            delay = target - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            self.jitter_ms.append((time.perf_counter() - target) * 1000.0)
+            o = self.robot.observe()
+            if self.worker_error is not None:  # no more chunks will come: hold until the end
+                self.robot.act(self.robot.hold())
+                continue
+            if not play_engine:
+                self.robot.act(self.robot.hold())
+                self.history[0] = o.obs
+                self.clock.advance(episode, 0)
+                continue
+            if o.done:
+                self._close_episode(episode, o)
+                episode += 1
+                o, t = self._new_episode(), 0
+            if t > 0 and o.step != prev_step + 1:  # the robot did not step exactly once since the last tick
+                self.stale_obs += 1
+            prev_step = o.step
+            self.history[t] = o.obs
+            self.history.pop(t - keep, None)
+            played = eng.action(t, self.robot.hold())
+            self.robot.act(played.action)
+            self.played.append((episode, t, played))
+            self.clock.advance(episode, t)
+            t += 1
+        if play_engine:
+            self._close_episode(episode, self.robot.observe(), finished=False)
+        return g_start + n_ticks
+
+    def _close_episode(self, episode: int, last: Observation, finished: bool = True) -> None:
+        """Latent transitions of an episode from its decisions (DESIGN.md section 2)."""
+        with self._lock:
+            ds = [d for d in self.decisions if d["episode"] == episode]
+        trans = []
+        for a, b in zip(ds, ds[1:]):
+            trans.append(sim.make_transition(a["s_rl"], a["w"], np.float32(-1.0), np.float32(1.0),
+                                             np.float32(self.engine.spec.gamma ** self.T.cycle_length), b["s_rl"]))
+        if ds and finished:  # the chunk in which the episode ended: success, failure or time-out
+            disc = np.float32(self.engine.spec.gamma ** self.T.cycle_length)
+            r, m = latent_reward(self.engine.spec, disc, last.success, True, last.truncated, np.float32(last.reward))
+            trans.append(sim.make_transition(ds[-1]["s_rl"], ds[-1]["w"], r, m, disc, ds[-1]["s_rl"]))
+        self.episodes.append(dict(episode=episode, steps=last.step, done=last.done, success=last.success, transitions=trans))
+
+    # ---- phases --------------------------------------------------------------------------------
+    def calibrate(self, calls: int, origin: float, g_start: int) -> tuple[dict[str, list[int]], int]:
+        """Ticks consumed by encode + pi_rl + denoise and by pi_rl + denoise while the control loop
+        ticks (the robot holding); returns them and the next tick."""
+        eng, clock = self.engine, self.clock
+        total, rl = [], []
+
+        def stages(ctx):
+            obs = self.history[0]
+            inter, guidance = eng.prepare(0, self.robot.hold())
+            return eng.denoise(ctx, eng.choose_w(eng.rl_state(obs, inter, obs), self._root), guidance)
+
+        def measure():
+            try:
+                for _ in range(self.config.warmup_calls):
+                    clock.wait_next()
+                    stages(eng.encode(self.history[0]))
+                eng.latency_ms.clear()
+                for _ in range(calls):
+                    k0 = clock.wait_next()
+                    stages(eng.encode(self.history[0]))
+                    total.append(ticks_consumed(k0, clock.g))
+                    ctx = eng.encode(self.history[0])
+                    k0 = clock.wait_next()
+                    stages(ctx)
+                    rl.append(ticks_consumed(k0, clock.g))
+            finally:
+                clock.halt()
+
+        self.history[0] = self.robot.observe().obs
+        worker = threading.Thread(target=measure, name="arli-calibrate", daemon=True)
+        worker.start()
+        g = g_start
+        while worker.is_alive():  # hold while measuring, a second at a time
+            g = self._control(origin, g, max(1, int(self.config.rate_hz)), play_engine=False)
+        worker.join()
+        return {"total": total, "rl": rl}, g
+
+    def run(self, origin: float, g_start: int, n_ticks: int) -> dict:
+        """The control loop (this thread) and the worker for `n_ticks` ticks; returns the report."""
+        self.clock.episode = self.engine.episode
+        worker = threading.Thread(target=self._worker, name="arli-inference", daemon=True)
+        worker.start()
+        try:
+            self._control(origin, g_start, n_ticks)
+        finally:
+            self.clock.halt()
+            worker.join(timeout=10.0)
+        if self.worker_error is not None:
+            raise RuntimeError(f"the inference worker failed: {self.worker_error!r}") from self.worker_error
+        return self.report()
+
+    # ---- report --------------------------------------------------------------------------------
+    def action_jumps(self) -> dict[str, list[float]]:
+        """max |a_t - a_{t-1}| for consecutive ticks of an episode: at a chunk boundary (the source
+        chunk changes, or hold <-> chunk) or within one chunk."""
+        out = {"boundary": [], "within_chunk": []}
+        for (e0, t0, p0), (e1, t1, p1) in zip(self.played, self.played[1:]):
+            if e0 != e1 or t1 != t0 + 1:
+                continue
+            jump = float(np.max(np.abs(p1.action - p0.action)))
+            same = p0.source.kind == p1.source.kind == "chunk" and p0.source.chunk == p1.source.chunk and p0.how == p1.how
+            out["within_chunk" if same else "boundary"].append(jump)
+        return out
+
+    def report(self) -> dict:
+        """The run's metrics (module docstring)."""
+        eng, jit = self.engine, np.asarray(self.jitter_ms or [np.nan])
+        late = [d for d in self.decisions if d["ready_step"] > d["due_step"]]
+        jumps = self.action_jumps()
+        return {
+            "rate_hz": self.config.rate_hz,
+            "steps": len(self.played),
+            "episodes": len(self.episodes),
+            "successes": sum(e["success"] for e in self.episodes),
+            "jitter_ms": {"p50": float(np.percentile(jit, 50)), "p99": float(np.percentile(jit, 99)), "max": float(np.max(jit))},
+            "deadline_misses": eng.counts["deadline_misses"],
+            "fallback_ticks": eng.counts["fallback_ticks"],
+            "hold_ticks": eng.counts["hold_ticks"],
+            "chunks": len(self.decisions),
+            "late_chunks": len(late),
+            "skipped_chunks": self.skipped,
+            "stale_observations": self.stale_obs,
+            "latency_ms": {s: percentiles(eng.latency_ms.get(s, [])) for s in STAGES},
+            "d": self.T.d,
+            "d_rl": self.T.d_rl,
+            "H": self.T.H,
+            "e": self.T.e,
+            "max_action_jump": {k: (max(v) if v else 0.0) for k, v in jumps.items()},
+            "transitions": sum(len(e["transitions"]) for e in self.episodes),
+        }
+
+
+def _warm(engine: Engine, obs: np.ndarray) -> None:
+    """Compile pi_rl and s_rl for this engine's shapes (the backend warms itself)."""
+    T = engine.timing
+    s_rl = engine.rl_state(obs, np.zeros((T.d, engine.A), np.float32), obs)
+    engine.choose_w(s_rl, jax.random.PRNGKey(0))
+    engine.latency_ms.clear()
+
+
+def run(robot: Robot, backend: BasePolicy, spec: sim.RolloutSpec, config: RealtimeConfig = RealtimeConfig(),
+        agent: sac.SACAgent | None = None, act_mode: sim.ActMode = "base") -> tuple[dict, Runtime]:
+    """Warm up, measure d and d_rl (unless given), then run at the wall clock for
+    `config.duration_s`; returns the report (the calibration's ticks consumed and latencies under
+    "calibration") and the runtime (played ticks, decisions, episodes with their transitions)."""
+    backend.warmup(spec.rtc.beta if spec.rtc is not None else None)
+    obs0 = robot.observe().obs
+    switch = sys.getswitchinterval()
+    sys.setswitchinterval(config.switch_interval_ms / 1000.0)
+    P = config.period_s
+    origin = time.perf_counter() + 0.05
+    robot.start(origin, P)
+    g, calibration = 0, {}
+    try:
+        if config.d is None:
+            probe_spec = dataclasses.replace(spec, timing=dataclasses.replace(spec.timing, d=spec.timing.d_rl))
+            probe = Engine(probe_spec, backend, agent, act_mode)
+            _warm(probe, obs0)
+            ticks, g = Runtime(robot, probe, config).calibrate(config.calibration_calls, origin, g)
+            d, d_rl = derive_delays(ticks["total"], ticks["rl"], config.percentile, config.margin_ticks)
+            calibration = {"ticks_consumed": {k: percentiles(v, (50, 99, 100)) for k, v in ticks.items()},
+                           "latency_ms": {s: percentiles(probe.latency_ms.get(s, [])) for s in STAGES}}
+        else:
+            d, d_rl = config.d, config.d_rl
+        engine = Engine(dataclasses.replace(spec, timing=realtime_timing(spec.timing, d, d_rl, config.rate_hz)),
+                        backend, agent, act_mode)
+        _warm(engine, obs0)
+        robot.reset()
+        engine.start_episode(robot.hold())
+        rt = Runtime(robot, engine, config)
+        g = max(g, math.ceil((time.perf_counter() + 0.01 - origin) / P))
+        before = robot.stats() if hasattr(robot, "stats") else {}
+        out = rt.run(origin, g, int(round(config.duration_s * config.rate_hz)))
+    finally:
+        robot.stop()
+        sys.setswitchinterval(switch)
+    out.update(duration_s=config.duration_s, calibration=calibration, margin_ticks=config.margin_ticks,
+               percentile=config.percentile)
+    if hasattr(robot, "stats"):  # counters over the run only
+        out.update({k: (v - before.get(k, 0) if k in COUNTERS else v) for k, v in robot.stats().items()})
+    return out, rt

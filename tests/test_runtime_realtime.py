@@ -1,0 +1,120 @@
+"""Wall-clock runtime: delays measured in control ticks, late chunks counted and never stalling or
+jumping the robot, recovery once inference is fast again; the simulated robot's clock."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+from flax import nnx
+
+from arli import schedule
+from arli.config import ConfigError, Timing
+from arli.policies import flow
+from arli.rollout import simulate as sim
+from arli.runtime import realtime as R
+from arli.runtime.protocol import FlowBackend, SlowBackend
+from arli.runtime.robot import Robot, SimulatedRobot
+from conftest import TraceEnv
+
+LONG = TraceEnv(max_steps=100_000)  # one episode for the whole run
+
+
+def tiny_backend(H):
+    cfg = flow.FlowPolicyConfig(obs_dim=1, action_dim=2, H=H, hidden=16, depth=1, context_dim=4)
+    return FlowBackend(flow.FlowPolicy(cfg, rngs=nnx.Rngs(0)))
+
+
+@pytest.fixture(scope="module")
+def backend():
+    return tiny_backend(8)
+
+
+def test_ticks_consumed_and_delays_from_percentiles():
+    assert R.ticks_consumed(10, 10) == 1  # done before the next tick: used one tick later
+    assert R.ticks_consumed(10, 13) == 4
+    assert R.derive_delays([1] * 9 + [3], [1] * 10, 99, 0) == (3, 1)
+    assert R.derive_delays([2, 2, 2], [1, 1, 2], 50, 1) == (3, 2)
+    assert R.derive_delays([1], [2], 99, 0) == (2, 2)  # d >= d_rl
+    t = R.realtime_timing(Timing(8, 4, 4, 1), 3, 2, 50)
+    assert (t.d, t.d_rl) == (3, 2)
+    with pytest.raises(ConfigError, match="measured d=5.*Lower the control rate"):
+        R.realtime_timing(Timing(8, 4, 4, 1), 5, 2, 50)
+    with pytest.raises(ConfigError, match="zero-latency"):
+        R.realtime_timing(Timing(8, 4, 2, 1, first_chunk="zero_latency"), 2, 1, 50)
+    with pytest.raises(ConfigError, match="both"):
+        R.RealtimeConfig(d=2)
+
+
+def test_simulated_robot_steps_in_real_time_with_the_latest_command():
+    robot = SimulatedRobot(LONG)
+    assert isinstance(robot, Robot)
+    robot.act(np.array([1.0, 2.0], np.float32))
+    origin = time.perf_counter() + 0.02
+    robot.start(origin, 0.02)
+    time.sleep(0.5)
+    robot.act(np.array([3.0, 4.0], np.float32))
+    time.sleep(0.1)
+    robot.stop()
+    o = robot.observe()
+    assert 15 <= o.step <= 32, o.step  # ~30 steps at 50 Hz; never more than the clock allows
+    log = np.asarray(robot._state.log)[: o.step]
+    np.testing.assert_array_equal(log[0], [1.0, 2.0])  # the command, repeated while no new one came
+    np.testing.assert_array_equal(log[-1], [3.0, 4.0])
+    assert robot.stale_steps == o.step - 2
+    robot.reset()
+    assert robot.observe().step == 0 and not robot.observe().done
+
+
+def test_measured_delays_count_the_ticks_a_slow_backbone_consumes():
+    """45 ms of backbone at 50 Hz cannot be ready within 2 ticks of 20 ms: d >= 3, d_rl covers pi_rl + denoise."""
+    spec = sim.RolloutSpec(timing=Timing(16, 8, 1, 1), rtc=sim.RTCConfig())
+    cfg = R.RealtimeConfig(duration_s=0.5, calibration_calls=5, warmup_calls=1, margin_ticks=0)
+    out, rt = R.run(SimulatedRobot(LONG), SlowBackend(tiny_backend(16), encode_ms=45), spec, cfg)
+    assert out["d"] >= 3 and 1 <= out["d_rl"] <= out["d"], out
+    assert out["calibration"]["ticks_consumed"]["total"]["p50"] >= 3
+    assert out["calibration"]["latency_ms"]["encode"]["p50"] >= 45
+    assert out["steps"] == 25 and rt.T.d == out["d"]
+
+
+class FirstCallsSlow(SlowBackend):
+    """The real backend with `encode_ms` added to its first `calls` encodes only."""
+
+    def __init__(self, inner, encode_ms, calls):
+        super().__init__(inner, encode_ms=encode_ms)
+        self.left = calls
+
+    def encode(self, obs):
+        self.left -= 1
+        if self.left < 0:
+            self.encode_ms = 0.0
+        return super().encode(obs)
+
+
+def test_late_chunks_are_counted_misses_not_a_stall_or_a_jump_and_the_runtime_recovers(backend):
+    """A backbone of 100 ms with d = 2 at 50 Hz (deadline 40 ms) for its first 10 calls (~1.2 s), then fast."""
+    slow = FirstCallsSlow(backend, encode_ms=100, calls=10)
+    spec = sim.RolloutSpec(timing=Timing(8, 4, 2, 1), rtc=sim.RTCConfig())
+    cfg = R.RealtimeConfig(duration_s=2.5, d=2, d_rl=1)
+    robot = SimulatedRobot(LONG)
+    out, rt = R.run(robot, slow, spec, cfg)
+    n = int(2.5 * 50)
+    assert out["steps"] == n, "the control loop played every tick"
+    assert out["deadline_misses"] > 3 and out["late_chunks"] > 3 and out["hold_ticks"] + out["fallback_ticks"] > 0
+    assert out["jitter_ms"]["max"] < 50.0, "a 100 ms inference call must not block the control loop"
+    # every executed action is what the schedule put at that absolute step: a chunk's position
+    # t - chunk_step(c, 0) of some decided chunk c, or the hold action; nothing else, no skipping
+    chunks, T = rt.engine.chunks, rt.T
+    hold = np.full(2, -5.0, np.float32)
+    for _, t, p in rt.played:
+        if p.how == "hold" or (p.source.kind == "hold" and p.how == "committed"):
+            np.testing.assert_array_equal(p.action, hold)
+            continue
+        ok = [c for c in chunks if 0 <= t - schedule.chunk_step(T, c, 0) < T.H
+              and np.array_equal(chunks[c][t - schedule.chunk_step(T, c, 0)], p.action)]
+        assert ok, f"tick {t} ({p.how}, {p.source}) played an action from no chunk at that absolute step"
+    # recovery: the last decisions are on time and their ticks play as committed
+    tail = rt.decisions[-5:]
+    assert all(d["ready_step"] <= d["due_step"] for d in tail), tail
+    assert all(p.how == "committed" for _, _, p in rt.played[-10:])
