@@ -13,6 +13,7 @@ import tyro
 from arli.config import ConfigError
 from arli.presets import FinetuneConfig
 from arli.pretrain.kinetix import PretrainConfig
+from arli.runtime.cli import RobotArgs, Serve, robot, serve
 
 
 @dataclasses.dataclass(frozen=True)
@@ -265,6 +266,8 @@ COMMANDS = {
     "compare": (Compare, None),
     "eval": (Eval, _eval),
     "plot": (Plot, _plot),
+    "serve": (Serve, serve),
+    "robot": (RobotArgs, robot),
 }
 
 
