@@ -165,6 +165,7 @@ class Runtime:
         self.robot, self.engine, self.config, self.T = robot, engine, config, engine.timing
         self.clock = TickClock()
         self.history: dict[int, np.ndarray] = {}
+        self.rewards: dict[int, float] = {}  # the episode's summed env reward at each tick
         self.played: list[tuple[int, int, Any]] = []  # (episode, tick, Played)
         self.jitter_ms: list[float] = []
         self.stale_obs = 0
@@ -217,7 +218,7 @@ class Runtime:
     def _new_episode(self) -> Observation:
         o = self.robot.reset()
         self.engine.start_episode(self.robot.hold())
-        self.history = {}
+        self.history, self.rewards = {}, {}
         return o
 
     def _control(self, origin: float, g_start: int, n_ticks: int, play_engine: bool = True) -> int:
@@ -248,7 +249,7 @@ class Runtime:
             if t > 0 and o.step != prev_step + 1:  # the robot did not step exactly once since the last tick
                 self.stale_obs += 1
             prev_step = o.step
-            self.history[t] = o.obs
+            self.history[t], self.rewards[t] = o.obs, o.reward
             self.history.pop(t - keep, None)
             played = eng.action(t, self.robot.hold())
             self.robot.act(played.action)
@@ -260,17 +261,25 @@ class Runtime:
         return g_start + n_ticks
 
     def _close_episode(self, episode: int, last: Observation, finished: bool = True) -> None:
-        """Latent transitions of an episode from its decisions (DESIGN.md section 2)."""
+        """Latent transitions of an episode from its decisions (DESIGN.md section 2): each decision to
+        the next, and the chunk in which the episode ended, whose s_rl' holds the final observation
+        (as the simulator's frozen one)."""
+        spec, T = self.engine.spec, self.T
         with self._lock:
             ds = [d for d in self.decisions if d["episode"] == episode]
+        disc = np.float32(spec.gamma ** T.cycle_length)
+        gained = lambda a, b: np.float32(self.rewards.get(b, last.reward) - self.rewards.get(a, 0.0))
         trans = []
         for a, b in zip(ds, ds[1:]):
-            trans.append(sim.make_transition(a["s_rl"], a["w"], np.float32(-1.0), np.float32(1.0),
-                                             np.float32(self.engine.spec.gamma ** self.T.cycle_length), b["s_rl"]))
-        if ds and finished:  # the chunk in which the episode ended: success, failure or time-out
-            disc = np.float32(self.engine.spec.gamma ** self.T.cycle_length)
-            r, m = latent_reward(self.engine.spec, disc, last.success, True, last.truncated, np.float32(last.reward))
-            trans.append(sim.make_transition(ds[-1]["s_rl"], ds[-1]["w"], r, m, disc, ds[-1]["s_rl"]))
+            r, m = latent_reward(spec, disc, False, False, False, gained(a["rl_step"], b["rl_step"]))
+            trans.append(sim.make_transition(a["s_rl"], a["w"], r, m, disc, b["s_rl"]))
+        if ds and finished:
+            a = ds[-1]
+            inter, _ = self.engine.prepare(a["j"] + 1, self.robot.hold())
+            obs_b = self.history.get(schedule.backbone_obs_step(T, a["j"] + 1), last.obs)
+            s_next = np.asarray(self.engine.rl_state(obs_b, inter, last.obs))
+            r, m = latent_reward(spec, disc, last.success, True, last.truncated, gained(a["rl_step"], None))
+            trans.append(sim.make_transition(a["s_rl"], a["w"], r, m, disc, s_next))
         self.episodes.append(dict(episode=episode, steps=last.step, done=last.done, success=last.success, transitions=trans))
 
     # ---- phases --------------------------------------------------------------------------------
