@@ -61,6 +61,20 @@ def test_resume_with_other_config_is_refused(tmp_path):
         train.finetune(dataclasses.replace(cfg, gamma=0.9), tmp_path / "run", resume=True, progress=False)
 
 
+def test_checkpoints_hold_only_the_filled_replay_rows(tmp_path):
+    cfg = dataclasses.replace(CFG, env_steps=240, eval_every=160, buffer_capacity=1000)
+    train.finetune(cfg, tmp_path / "run", progress=False)
+    meta = checkpoint.read_meta(tmp_path / "run" / "checkpoint.msgpack")
+    recs = checkpoint.read_jsonl(tmp_path / "run" / "metrics.jsonl")
+    assert meta["buffer_rows"] == max(recs[-1]["train/transitions"]) < cfg.buffer_capacity
+    env, spec, _ = train.setup(cfg)
+    template = jax.vmap(lambda s: train.init_state(cfg, env, spec, s))(np.asarray(cfg.seeds))
+    ts, _ = train.load_run_state(tmp_path / "run", cfg, template)
+    assert ts.buffer.data["obs"].shape[1] == cfg.buffer_capacity  # restored to full capacity
+    assert not np.asarray(ts.buffer.data["obs"][:, meta["buffer_rows"]:]).any()  # the rest are zeros
+    assert np.asarray(ts.buffer.data["discounts"][:, : meta["buffer_rows"]]).all()  # filled rows came back
+
+
 @pytest.mark.parametrize("damage", ["truncated", "garbage", "empty"])
 def test_a_damaged_checkpoint_is_refused_with_what_to_do(tmp_path, damage, capsys):
     cfg = dataclasses.replace(CFG, env_steps=240, eval_every=160)
@@ -181,8 +195,8 @@ def test_a_batch_of_methods_reproduces_each_method_run_alone(tmp_path):
         assert b["curve"] == alone["curve"] and b["train_curve"] == alone["train_curve"]
         env, spec, _ = train.setup(c)
         template = jax.vmap(lambda s: train.init_state(c, env, spec, s))(np.asarray(c.seeds))
-        got, _ = checkpoint.load(tmp_path / "batch" / c.method / "checkpoint.msgpack", template, config=c)
-        want, _ = checkpoint.load(tmp_path / "alone" / c.method / "checkpoint.msgpack", template, config=c)
+        got, _ = train.load_run_state(tmp_path / "batch" / c.method, c, template)
+        want, _ = train.load_run_state(tmp_path / "alone" / c.method, c, template)
         for x, y in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want)):
             np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
     # the batch resumes as one program, each method from its own run directory

@@ -108,6 +108,15 @@ def save(path: str | Path, tree: Any, meta: dict, config: Any = None) -> None:
     atomic_write_bytes(path, serialization.msgpack_serialize(payload))
 
 
+def read_meta(path: str | Path) -> dict:
+    """The metadata of a checkpoint written by `save` (to shape the template `load` needs)."""
+    try:
+        payload = serialization.msgpack_restore(Path(path).read_bytes())
+        return json.loads(payload["meta"])
+    except Exception:
+        return {}  # `load` reports what is wrong with the file
+
+
 def load(path: str | Path, template: Any, config: Any = None, may_differ: tuple[str, ...] = ()) -> tuple[Any, dict]:
     """Restore a pytree saved by `save` into the structure of `template`; checks shapes and config
     (top-level config fields named in `may_differ`, such as a longer budget, may change)."""

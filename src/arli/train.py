@@ -107,8 +107,8 @@ def init_state(cfg: presets.FinetuneConfig, env: Env, spec: sim.RolloutSpec, see
     )
     buffer = replay.create(example, cfg.buffer_capacity)
     carries = jax.vmap(lambda k: sim.init_carry(env, spec, k))(jax.random.split(k_env, cfg.num_envs))
-    z = jnp.int32(0)
-    return TrainState(agent, buffer, carries, k_run, z, z, z, z)
+    z = jnp.zeros(4, jnp.int32)  # four distinct counters (a donated state may not alias its leaves)
+    return TrainState(agent, buffer, carries, k_run, z[0], z[1], z[2], z[3])
 
 
 def collect(env: Env, spec: sim.RolloutSpec, policy: flow.FlowPolicy, act_mode: sim.ActMode, ts: TrainState,
@@ -153,8 +153,9 @@ def _block_fns(env: Env, spec: sim.RolloutSpec, num_updates: int, eval_episodes:
     def evaluate(policy, agent, key, rtc_scale, mode):
         return sim.evaluate(env, spec, policy, agent, mode, key, eval_episodes, rtc_scale)
 
-    warm_j = jax.jit(jax.vmap(warm, in_axes=(None, 0, 0, None)), static_argnums=3)
-    train_j = jax.jit(jax.vmap(train, in_axes=(None, 0, 0, None)), static_argnums=3)
+    # the train state is donated: XLA updates the replay buffers in place instead of copying them
+    warm_j = jax.jit(jax.vmap(warm, in_axes=(None, 0, 0, None)), static_argnums=3, donate_argnums=1)
+    train_j = jax.jit(jax.vmap(train, in_axes=(None, 0, 0, None)), static_argnums=3, donate_argnums=1)
     eval_j = jax.jit(jax.vmap(evaluate, in_axes=(None, 0, 0, 0, None)), static_argnums=4)
     return warm_j, train_j, eval_j
 
@@ -251,6 +252,24 @@ class _Run:
         """This run's rows of a batched pytree."""
         return jax.tree_util.tree_map(lambda x: x[self.rows], tree)
 
+    def save(self, ts: TrainState, iteration: int, digest: str) -> None:
+        """Checkpoint this run's rows, with only the filled rows of its replay buffers: the rest
+        are zeros (`replay.create`) and `load` restores them as such, so a resume is exact."""
+        part = self.take(ts)
+        rows = int(np.asarray(part.buffer.size).max())
+        data = jax.tree_util.tree_map(lambda x: x[:, :rows], part.buffer.data)
+        meta = {"iteration": iteration, "base_policy_sha256": digest, "buffer_rows": rows}
+        checkpoint.save(self.ckpt, part.replace(buffer=part.buffer.replace(data=data)), meta, config=self.cfg)
+
+    def load(self, template: TrainState) -> tuple[TrainState, dict]:
+        """Inverse of `save` into this run's rows of `template`."""
+        full = self.take(template)
+        rows = checkpoint.read_meta(self.ckpt).get("buffer_rows", full.buffer.capacity)
+        trimmed = full.replace(buffer=full.buffer.replace(data=jax.tree_util.tree_map(lambda x: x[:, :rows], full.buffer.data)))
+        part, meta = checkpoint.load(self.ckpt, trimmed, config=self.cfg, may_differ=RESUMABLE_CHANGES)
+        data = jax.tree_util.tree_map(lambda z, x: z.at[:, :rows].set(x), full.buffer.data, part.buffer.data)
+        return part.replace(buffer=part.buffer.replace(data=data)), meta
+
 
 def _open_runs(runs: list[_Run], template: TrainState, resume: bool, digest: str) -> tuple[TrainState, int | None]:
     """Each run's checkpoint (resume) or fresh state, stacked into one batched state, and the
@@ -258,7 +277,7 @@ def _open_runs(runs: list[_Run], template: TrainState, resume: bool, digest: str
     parts, done = [], set()
     for r in runs:
         if resume and r.ckpt.exists():
-            part, meta = checkpoint.load(r.ckpt, r.take(template), config=r.cfg, may_differ=RESUMABLE_CHANGES)
+            part, meta = r.load(template)
             if meta.get("base_policy_sha256", digest) != digest:
                 raise ConfigError(
                     f"{r.dir} was trained on another base policy file than "
@@ -282,7 +301,8 @@ def _open_runs(runs: list[_Run], template: TrainState, resume: bool, digest: str
             f"runs {[str(r.dir) for r in runs]} stopped at different points ({sorted(map(str, done))}) and cannot "
             "continue as one batch; resume them separately (--no-batch-methods)"
         )
-    return jax.tree_util.tree_map(lambda *x: jnp.concatenate(x), *parts), done.pop()
+    # one fresh buffer per leaf (the training programs donate their state; no two leaves may alias)
+    return jax.tree_util.tree_map(lambda *x: jnp.concatenate(x).copy(), *parts), done.pop()
 
 
 def finetune_batch(cfgs, run_dirs, resume: bool = False, progress: bool = True) -> list[dict]:
@@ -302,7 +322,7 @@ def finetune_batch(cfgs, run_dirs, resume: bool = False, progress: bool = True) 
 
     def save(ts, it):
         for r in runs:
-            checkpoint.save(r.ckpt, r.take(ts), {"iteration": it, "base_policy_sha256": digest}, config=r.cfg)
+            r.save(ts, it, digest)
 
     ts, done_iters = _open_runs(runs, template, resume, digest)
     if done_iters is None:
@@ -422,6 +442,11 @@ def _eval_keys(seeds: jax.Array, iteration: int) -> jax.Array:
     return jax.vmap(lambda s: jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(s), 99), iteration))(seeds)
 
 
+def load_run_state(run_dir: str | Path, cfg: presets.FinetuneConfig, template: TrainState) -> tuple[TrainState, dict]:
+    """A run directory's checkpointed state (all its seeds) in the shape of `template`, and its meta."""
+    return _Run(cfg, Path(run_dir), slice(0, len(cfg.seeds))).load(template)
+
+
 def evaluate_run(run_dir: str | Path, episodes: int, reproduce: bool = False) -> dict:
     """Evaluate a saved run's pi_rl (mean and sampled noise) and its base policy on `episodes` fresh
     episodes per seed. `reproduce`: with the run's own keys and episode count of its last
@@ -433,7 +458,7 @@ def evaluate_run(run_dir: str | Path, episodes: int, reproduce: bool = False) ->
     cfg = presets.config_from_dict(json.loads(cfg_path.read_text())["config"])
     env, spec, policy, seeds, rtc_scale = setup_batch([cfg])
     template = jax.vmap(lambda s: init_state(cfg, env, spec, s))(seeds)
-    ts, meta = checkpoint.load(run_dir / "checkpoint.msgpack", template, config=cfg)
+    ts, meta = load_run_state(run_dir, cfg, template)
     if reproduce:
         episodes = cfg.eval_episodes
         keys = _eval_keys(seeds, meta["iteration"])

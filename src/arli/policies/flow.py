@@ -219,11 +219,13 @@ def train_bc(
     batch_size: int = 256,
     lr: float = 3e-4,
     progress: bool = True,
+    on_epoch: Callable[[int, FlowPolicy], None] | None = None,
 ) -> tuple[FlowPolicy, list[float]]:
     """BC by flow matching with Adam (DESIGN.md §3); returns (policy, per-epoch mean losses).
 
     `mask [N, H]` marks the chunk positions that hold real actions (None: all); the others are left
-    out of the loss (`bc_loss`).
+    out of the loss (`bc_loss`). `on_epoch(epoch, policy)` sees the policy after each epoch
+    (1-based), e.g. to keep snapshots of an early-stopped checkpoint.
     """
     obs, chunks = np.asarray(obs, np.float32), np.asarray(chunks, np.float32)
     mask = np.ones(chunks.shape[:2], bool) if mask is None else np.asarray(mask, bool)
@@ -252,6 +254,8 @@ def train_bc(
             )
             history.append(float(loss))
             bar.update(advance=1, info=f"loss={history[-1]:.4f}")
+            if on_epoch is not None:
+                on_epoch(epoch + 1, nnx.merge(graphdef, params))
     return nnx.merge(graphdef, params), history
 
 

@@ -160,7 +160,7 @@ def init_carry(env: Env, spec: RolloutSpec, key: jax.Array) -> Carry:
     if spec.timing.first_chunk == "zero_latency":  # nothing is committed before the first chunk
         committed, valid = jnp.zeros_like(committed), jnp.zeros_like(valid)
     f = jnp.asarray(False)
-    return Carry(env_state, obs, obs, committed, valid, jnp.asarray(True), f)
+    return Carry(env_state, obs, jnp.copy(obs), committed, valid, jnp.asarray(True), f)  # no aliased leaves (donation)
 
 
 def _choose_w(spec, agent, act_mode: ActMode, s_rl, action_dim, key) -> jax.Array:
@@ -368,17 +368,27 @@ def evaluate(
     num_episodes: int,
     rtc_scale: jax.Array | float = 1.0,
 ) -> jax.Array:
-    """Success rate over `num_episodes` fresh episodes (one jitted program; vmappable)."""
+    """Success rate over `num_episodes` fresh episodes (one jitted program; vmappable).
+
+    Cycles run until every episode has ended (at most the cycles `env.max_steps` needs), so an
+    evaluation whose episodes all finish early stops early."""
     n_cycles = -(-env.max_steps // spec.timing.cycle_length) + 2
     k_init, k_run = jax.random.split(key)
     carries = jax.vmap(lambda k: init_carry(env, spec, k))(jax.random.split(k_init, num_episodes))
+    keys = jax.random.split(k_run, n_cycles)
 
-    def body(carries, k):
-        keys = jax.random.split(k, num_episodes)
+    def body(c):
+        i, carries, successes = c
+        step_keys = jax.random.split(keys[i], num_episodes)
         carries, _, _, stats = jax.vmap(
             lambda c, kk: run_cycle(env, spec, policy, agent, act_mode, c, kk, auto_reset=False, rtc_scale=rtc_scale)
-        )(carries, keys)
-        return carries, stats["successes"]
+        )(carries, step_keys)
+        return i + 1, carries, successes | stats["successes"]
 
-    _, successes = jax.lax.scan(body, carries, jax.random.split(k_run, n_cycles))
-    return successes.any(axis=0).mean()
+    def running(c):
+        i, carries, _ = c
+        return (i < n_cycles) & ~carries.finished.all()
+
+    init = (jnp.int32(0), carries, jnp.zeros((num_episodes,), bool))
+    _, _, successes = jax.lax.while_loop(running, body, init)
+    return successes.mean()
