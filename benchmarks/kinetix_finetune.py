@@ -39,21 +39,37 @@ def _base(methods: dict) -> dict:
             "base_success_rtc": float(np.mean(rtc)) if rtc else None}
 
 
+def _gap(methods: dict, a: str, b: str | None, key: str) -> dict | None:
+    """Final success of method `a` minus that of `b` (None: a's own base policy), mean and stderr
+    over seeds. Different methods' seeds are independent runs: stderr = sqrt(se_a^2 + se_b^2); the
+    base gap is paired per seed."""
+    per_seed = key.replace("_mean", "_per_seed")
+    ra = methods.get(a)
+    if ra is None or ra.get(per_seed) is None:
+        return None
+    x = np.asarray(ra[per_seed], float)
+    se = lambda v: float(v.std(ddof=1) / np.sqrt(len(v))) if len(v) > 1 else 0.0
+    if b is None:
+        base = np.asarray(ra["base_success_per_seed"] if "base_success_per_seed" in ra else [ra["base_success"]] * len(x), float)
+        return {"mean": float((x - base).mean()), "stderr": se(x - base)}
+    rb = methods.get(b)
+    if rb is None or rb.get(per_seed) is None:
+        return None
+    y = np.asarray(rb[per_seed], float)
+    return {"mean": float(x.mean() - y.mean()), "stderr": float(np.hypot(se(x), se(y)))}
+
+
 def _claim(methods: dict, key: str = "final_success_mean") -> dict:
-    """The paper's claim on one task, as gaps in final success: ARLI (with or without RTC) against
-    naive async DSRL (goal >= +0.2), against residual RL and against its base policy; and, to tell
-    the ARLI state's share from RTC's, each ARLI variant against the DSRL variant with the same
-    execution."""
-    f = {m: r[key] for m, r in methods.items() if r.get(key) is not None}
+    """The paper's claim on one task, as gaps in final success with their stderr over seeds: ARLI
+    against naive async DSRL without RTC (the paper's central comparison, goal >= +0.2), ARLI with
+    RTC against DSRL with RTC (the ARLI state's share when both use RTC), against residual RL, and
+    against its base policy; also ARLI with RTC against naive DSRL."""
     out = {}
-    for arli, dsrl in (("arli", "dsrl"), ("arli_rtc", "dsrl_rtc"), ("arli_rtc", "dsrl")):
-        if arli in f and dsrl in f:
-            out[f"{arli}_minus_{dsrl}"] = f[arli] - f[dsrl]
-    for arli in ("arli", "arli_rtc"):
-        if arli in f and "residual" in f:
-            out[f"{arli}_minus_residual"] = f[arli] - f["residual"]
-        if arli in f:
-            out[f"{arli}_minus_base"] = f[arli] - methods[arli]["base_success"]
+    for a, b in (("arli", "dsrl"), ("arli_rtc", "dsrl_rtc"), ("arli_rtc", "residual"), ("arli_rtc", None),
+                 ("arli", None), ("arli_rtc", "dsrl"), ("arli", "residual")):
+        g = _gap(methods, a, b, key)
+        if g is not None:
+            out[f"{a}_minus_{b or 'base'}"] = g
     return out
 
 
@@ -76,6 +92,10 @@ def main() -> None:
     p.add_argument("--seeds", type=int, nargs="+", default=None)
     p.add_argument("--env-action-noise", type=float, default=None,
                    help="Gaussian action noise in the env, training and evaluation (RTC's benchmark: 0.1)")
+    p.add_argument("--utd", type=int, default=None, help="override the preset's UTD (e.g. a tiny CPU try of a GPU preset)")
+    p.add_argument("--num-critics", type=int, default=None, help="override the preset's critic ensemble size")
+    p.add_argument("--buffer-capacity", type=int, default=None,
+                   help="override the replay capacity (the paper preset's 1M rows of 1382-dim states need ~11 GB per run)")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--ray-address", default=None)
     p.add_argument("--no-batch-methods", dest="batch_methods", action="store_false",
@@ -105,6 +125,12 @@ def main() -> None:
         cfg = dataclasses.replace(cfg, seeds=tuple(args.seeds))
     if args.env_action_noise is not None:
         cfg = dataclasses.replace(cfg, env_action_noise=args.env_action_noise)
+    if args.buffer_capacity:
+        cfg = dataclasses.replace(cfg, buffer_capacity=args.buffer_capacity)
+    for field, value in (("utd", args.utd), ("num_critics", args.num_critics)):
+        if value is not None:
+            cfg = dataclasses.replace(cfg, sac=dataclasses.replace(cfg.sac, **{field: value}),
+                                      residual_sac=dataclasses.replace(cfg.residual_sac, **{field: value}))
     t0 = time.time()
     summary = {"benchmark": "kinetix", "preset": args.preset, "command": "python " + " ".join(sys.argv),
                "machine": compare.machine(), "seeds": list(cfg.seeds), "env_steps": cfg.env_steps,
@@ -131,7 +157,7 @@ def main() -> None:
         s = compare.summarise("kinetix", tcfg, results, None)
         summary["tasks"][task] = {
             "env_steps": tcfg.env_steps, "command": summary["command"], "machine": summary["machine"],
-            "methods": {m: {k: r[k] for k in ("base_success", "final_success_mean", "final_success_stderr",
+            "methods": {m: {k: r[k] for k in ("base_success", "base_success_per_seed", "base_noise", "final_success_mean", "final_success_stderr",
                                                "final_success_per_seed", "train_success_per_seed", "curve", "train_curve",
                                                "final_success_sampled_mean", "final_success_sampled_stderr",
                                                "final_success_sampled_per_seed", "curve_sampled") if k in r}

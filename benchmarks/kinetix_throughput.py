@@ -3,7 +3,8 @@
     python benchmarks/kinetix_throughput.py [--level l/mjc_swimmer] [--presets cpu_kinetix paper_kinetix]
 
 Writes results/kinetix/throughput.json. Per preset: environment steps/s and SAC gradient updates/s
-of the jitted training block (rollout + updates, all seeds and the --methods batched), compile excluded; the raw
+of the jitted training block (rollout + updates, all seeds and the --methods batched), compile excluded, and
+a second figure with the preset's evaluations and checkpoint writes counted in; the raw
 `scan(vmap(step))` throughput of the same level in the same run; XLA's FLOP count of one update
 and the matmul FLOP/s this CPU reaches, giving the update rate a pure-FLOP bound would allow.
 The base policy is the level's shipped one unless --base-policy names another; its file also
@@ -76,25 +77,62 @@ def update_flops(cfg, obs_dim, w_dim) -> float:
     return float(cost["flops"])
 
 
-def loop_throughput(cfg, methods, iters: int) -> dict:
-    """The training block of `methods` (equal shapes, one program) x the preset's seeds."""
+def loop_throughput(cfg, methods, iters: int, repeats: int = 2) -> dict:
+    """The training block of `methods` (equal shapes, one program) x the preset's seeds, and the
+    same with the preset's evaluations (mean and, with eval_sampled, sampled noise over
+    eval_episodes, every eval_every env steps) and checkpoint writes counted in."""
     cfgs = [dataclasses.replace(cfg, method=m) for m in methods]
     env, spec, policy, seeds, rtc = train.setup_batch(cfgs)
     num_updates = cfg.sac.utd * cfg.num_envs
-    _, train_j, _ = train._block_fns(env, spec, num_updates, 1)
+    _, train_j, eval_j = train._block_fns(env, spec, num_updates, cfg.eval_episodes)
     ts = jax.vmap(lambda s: train.init_state(cfg, env, spec, s))(seeds)
+    ts = jax.tree_util.tree_map(lambda x: x.copy(), ts)
     ts = jax.vmap(lambda t, r: train.collect(env, spec, policy, "warmup", t, r)[0])(ts, rtc)  # a non-empty buffer
     t = time.perf_counter()
     ts, _ = train_j(policy, ts, rtc, iters)
     jax.block_until_ready(ts)
     compile_s = time.perf_counter() - t
-    dt, _ = timed(lambda p, s: train_j(p, s, rtc, iters), policy, ts, repeats=2)
+    best = float("inf")
+    for _ in range(repeats):  # the state is donated: each call continues from the last
+        t = time.perf_counter()
+        ts, _ = train_j(policy, ts, rtc, iters)
+        jax.block_until_ready(ts)
+        best = min(best, time.perf_counter() - t)
     runs = len(seeds)
     steps = iters * cfg.num_envs * spec.timing.cycle_length * runs
+    modes = ["mean"] + (["policy"] if cfg.eval_sampled else [])
+    eval_s = 0.0
+    for mode in modes:
+        keys = jax.vmap(lambda s: jax.random.fold_in(jax.random.PRNGKey(s), 7))(seeds)
+        jax.block_until_ready(eval_j(policy, ts.agent, keys, rtc, mode))  # compile
+        t = time.perf_counter()
+        jax.block_until_ready(eval_j(policy, ts.agent, keys, rtc, mode))
+        eval_s += time.perf_counter() - t
+    import tempfile
+
+    capacity = ts.buffer.capacity
+
+    def save_time(rows):  # a checkpoint of runs whose buffers hold `rows` rows each
+        with tempfile.TemporaryDirectory() as tmp:
+            run = train._Run(cfgs[0], Path(tmp), slice(0, len(cfg.seeds)))
+            full = ts.replace(buffer=ts.buffer.replace(size=jnp.full_like(ts.buffer.size, rows)))
+            t = time.perf_counter()
+            run.save(full, 0, "")
+            return time.perf_counter() - t
+
+    mid_rows = min(capacity, cfg.env_steps // spec.timing.cycle_length // 2)  # the fill halfway through a run
+    save_s, save_full_s = save_time(mid_rows), save_time(capacity)
+    per_eval = (eval_s + save_s * len(methods))  # one evaluation pair and each method's checkpoint
+    block_steps_per_s = steps / best
+    evals_per_step = 1.0 / (cfg.eval_every * runs)  # evaluations per env step of all runs
+    with_eval = 1.0 / (1.0 / block_steps_per_s + per_eval * evals_per_step)
     return {
         "methods": list(methods), "runs": runs, "num_envs": cfg.num_envs, "utd": cfg.sac.utd, "num_critics": cfg.sac.num_critics,
         "rl_obs": cfg.rl_obs, "iterations_timed": iters, "first_call_s": compile_s,
-        "env_steps_per_s": steps / dt, "updates_per_s": iters * num_updates * runs / dt,
+        "env_steps_per_s": block_steps_per_s, "updates_per_s": iters * num_updates * runs / best,
+        "eval_s": eval_s, "eval_modes": modes, "eval_episodes": cfg.eval_episodes, "eval_every": cfg.eval_every,
+        "checkpoint_s": save_s, "checkpoint_rows": mid_rows, "checkpoint_full_capacity_s": save_full_s,
+        "env_steps_per_s_with_eval": with_eval,
         "obs_dim": spec.rl_state_dim(env.obs_dim, env.action_dim), "w_dim": spec.w_dim(env.action_dim),
     }
 

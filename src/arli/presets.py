@@ -85,7 +85,7 @@ PRESETS: dict[str, FinetuneConfig] = {
     "paper_kinetix": FinetuneConfig(
         env="kinetix/l/mjc_swimmer", env_action_noise=0.1, timing=Timing(H=8, e=4, d=4, d_rl=1),
         noise=dsrl.PAPER_KINETIX_NOISE, rtc=RTCConfig("exp", 5.0), sac=dsrl.PAPER_KINETIX_SAC, gamma=0.999, num_envs=1, env_steps=1_000_000,
-        warmup_transitions=500, eval_every=20_000, eval_episodes=50,
+        warmup_transitions=500, eval_every=20_000, eval_episodes=50, eval_sampled=True,
     ),
     # Kinetix on 2 CPU cores: the paper's networks and timing with 2 critics, UTD 2 and 8 envs per
     # seed (gradient steps per env step 0.5 instead of 5; residual RL: 2 critics, 1 instead of 4),
