@@ -98,8 +98,8 @@ def main() -> None:
                    help="override the replay capacity (the paper preset's 1M rows of 1382-dim states need ~11 GB per run)")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--ray-address", default=None)
-    p.add_argument("--no-batch-methods", dest="batch_methods", action="store_false",
-                   help="one program per method instead of one per group of equal shapes")
+    p.add_argument("--batch-methods", action=argparse.BooleanOptionalAction, default=None,
+                   help="one program per group of equal shapes (default: on an accelerator, not on a CPU)")
     p.add_argument("--out", default=None,
                    help="results folder (default results/kinetix/finetune, with _noise<N> appended for env noise)")
     p.add_argument("--plot-only", action="store_true",

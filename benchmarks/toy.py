@@ -31,8 +31,8 @@ def main() -> None:
     p.add_argument("--delay-episodes", type=int, default=2048)
     p.add_argument("--workers", type=int, default=2, help="methods trained in parallel processes")
     p.add_argument("--ray-address", default=None, help="run the methods on a Ray cluster (auto, ray://host:port, local)")
-    p.add_argument("--no-batch-methods", dest="batch_methods", action="store_false",
-                   help="one program per method instead of one per group of equal shapes")
+    p.add_argument("--batch-methods", action=argparse.BooleanOptionalAction, default=None,
+                   help="one program per group of equal shapes (default: on an accelerator, not on a CPU)")
     args = p.parse_args()
     cfg = presets.get_preset("cpu_toy")
     if args.env_steps:

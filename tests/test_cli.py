@@ -114,6 +114,30 @@ def test_compare_workers_end_when_their_parent_is_killed(tmp_path):
     assert not alive(worker)
 
 
+def _affinity(_):
+    import os
+    import time
+
+    time.sleep(0.5)  # both workers start before either returns
+    return sorted(os.sched_getaffinity(0))
+
+
+def test_local_workers_are_pinned_one_core_each():
+    import concurrent.futures as cf
+    import multiprocessing as mp
+    import os
+
+    from arli.experiments.compare import _exit_with_parent
+
+    cores = tuple(sorted(os.sched_getaffinity(0)))
+    ctx = mp.get_context("spawn")
+    n = min(2, len(cores))
+    with cf.ProcessPoolExecutor(n, mp_context=ctx, initializer=_exit_with_parent,
+                                initargs=(os.getpid(), ctx.Value("i", 0), cores)) as pool:
+        seen = sorted(tuple(x) for x in pool.map(_affinity, range(n)))
+    assert seen == [(c,) for c in cores[:n]]  # one core each, and different ones
+
+
 def test_pretrain_presets_set_the_budget_and_fields_override_them():
     cpu = cli._pretrain_args(["kinetix/l/car_launch"])
     assert cpu.config.level == "l/car_launch" and cpu.config.work_dir == "runs/pretrain"

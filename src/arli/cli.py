@@ -83,8 +83,9 @@ class Compare:
     """Also measure the base policy's success at d = 0..e."""
     workers: int = 2
     """Jobs (groups of methods) trained in parallel local processes."""
-    batch_methods: bool = True
-    """Train methods of equal shapes (dsrl with dsrl_rtc, arli with arli_rtc) as one program."""
+    batch_methods: bool | None = None
+    """Train methods of equal shapes (dsrl with dsrl_rtc, arli with arli_rtc) as one program
+    (default: on an accelerator yes, on a CPU no, where one program per method per core is faster)."""
     ray_address: str | None = None
     """Run the methods as tasks on a Ray cluster ("auto", "ray://host:port", "local")."""
 

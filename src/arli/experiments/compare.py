@@ -50,10 +50,19 @@ def base_success_by_delay(cfg: presets.FinetuneConfig, delays, num_episodes: int
     return out
 
 
-def _exit_with_parent(parent: int) -> None:
+def _exit_with_parent(parent: int, counter=None, cores: tuple[int, ...] = ()) -> None:
     """Worker initializer: end this process when the parent is gone (killed, not just interrupted),
-    so that no orphan keeps training; runs resume from their last checkpoint."""
+    so that no orphan keeps training; runs resume from their last checkpoint. With `cores`, the
+    i-th worker to start is pinned to `cores[i % len(cores)]`, before its XLA client exists: one
+    single-core program per core runs a CPU's small GEMMs better than one program on two threads
+    (results/kinetix/throughput.json)."""
     import threading
+
+    if cores and counter is not None:
+        with counter.get_lock():
+            i = counter.value
+            counter.value += 1
+        os.sched_setaffinity(0, {cores[i % len(cores)]})
 
     def watch():
         while True:
@@ -70,7 +79,7 @@ def _finetune_group(cfgs, run_dirs, resume: bool, progress: bool) -> list[dict]:
 
 def run_methods(
     cfg: presets.FinetuneConfig, methods, out_dir: Path, resume: bool = True, progress: bool = True, workers: int = 1,
-    ray_address: str | None = None, batch_methods: bool = True,
+    ray_address: str | None = None, batch_methods: bool | None = None, pin_cores: bool = True,
 ) -> dict:
     """Finetune every method (all seeds batched) under `out_dir/<method>`; returns their summaries.
 
@@ -79,7 +88,12 @@ def run_methods(
     every group is one job. With `workers > 1` jobs run in that many local processes (one XLA CPU
     client each); with `ray_address` ("auto", "ray://host:port", or "local" for a local Ray) they run
     as Ray tasks, one CPU each (`out_dir` must then be on a file system the workers share).
+    `batch_methods=None` batches on an accelerator and not on a CPU, where the updates already fill
+    the cores and the non-RTC rows of a batch would pay for RTC's vector-Jacobian products.
+    `pin_cores` pins each local worker process to a core of its own.
     """
+    if batch_methods is None:
+        batch_methods = jax.default_backend() != "cpu"
     groups = train.batch_groups(cfg, methods) if batch_methods else [[m] for m in methods]
     jobs = [([dataclasses.replace(cfg, method=m) for m in g], [str(Path(out_dir) / m) for m in g]) for g in groups]
     results = {}
@@ -105,8 +119,11 @@ def run_methods(
         import concurrent.futures as cf
         import multiprocessing as mp
 
-        with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_exit_with_parent,
-                                    initargs=(os.getpid(),)) as pool:
+        ctx = mp.get_context("spawn")
+        cores = tuple(sorted(os.sched_getaffinity(0)))
+        pin = cores if pin_cores and workers <= len(cores) else ()  # one core per worker, when there are enough
+        with cf.ProcessPoolExecutor(workers, mp_context=ctx, initializer=_exit_with_parent,
+                                    initargs=(os.getpid(), ctx.Value("i", 0), pin)) as pool:
             futures = {pool.submit(_finetune_group, c, dirs, resume, False): i for i, (c, dirs) in enumerate(jobs)}
             for fut in cf.as_completed(futures):
                 report(groups[futures[fut]], fut.result())
