@@ -4,7 +4,7 @@
 # 10k steps over 50 episodes with pi_rl's mean and sampled noise, env action noise 0.1.
 #
 #   bash benchmarks/gpu_kinetix.sh                       # on a machine with jax[cuda12]==0.9.0 installed
-#   ENV_STEPS=800 EVAL_EVERY=400 UTD=1 CRITICS=2 bash benchmarks/gpu_kinetix.sh   # a tiny CPU try
+#   ENV_STEPS=400 EVAL_EVERY=200 UTD=1 CRITICS=2 RUNS=/tmp/try OUT=/tmp/try bash benchmarks/gpu_kinetix.sh  # a tiny CPU try
 #
 # Each task's methods run as the batched programs of `arli compare` (equal shapes together), one
 # task after another; runs resume (runs/bench_kinetix/paper_kinetix_noise0.1/...), and the results
@@ -15,6 +15,7 @@ PY=${PY:-python}
 ENV_STEPS=${ENV_STEPS:-100000}
 EVAL_EVERY=${EVAL_EVERY:-10000}
 OUT=${OUT:-results/kinetix/finetune_paper}
+RUNS=${RUNS:-runs/bench_kinetix}
 extra=()
 [[ -n "${UTD:-}" ]] && extra+=(--utd "$UTD")
 [[ -n "${CRITICS:-}" ]] && extra+=(--num-critics "$CRITICS")
@@ -23,6 +24,6 @@ export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-$HOME/.cache/arli-
 for task in l/mjc_swimmer l/mjc_walker l/car_launch; do
   "$PY" benchmarks/kinetix_finetune.py --preset paper_kinetix --tasks "$task" --env-steps "$ENV_STEPS" \
     --eval-every "$EVAL_EVERY" --seeds 0 1 2 --env-action-noise 0.1 --buffer-capacity 100000 --workers 1 \
-    --out "$OUT" "${extra[@]}"
+    --runs "$RUNS" --out "$OUT" "${extra[@]}"
 done
 echo "results in $OUT"

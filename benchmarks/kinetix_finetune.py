@@ -100,6 +100,7 @@ def main() -> None:
     p.add_argument("--ray-address", default=None)
     p.add_argument("--batch-methods", action=argparse.BooleanOptionalAction, default=None,
                    help="one program per group of equal shapes (default: on an accelerator, not on a CPU)")
+    p.add_argument("--runs", default="runs/bench_kinetix", help="where the run directories go (resumed when present)")
     p.add_argument("--out", default=None,
                    help="results folder (default results/kinetix/finetune, with _noise<N> appended for env noise)")
     p.add_argument("--plot-only", action="store_true",
@@ -151,7 +152,7 @@ def main() -> None:
     for task in args.tasks:
         tcfg = dataclasses.replace(cfg, env=f"kinetix/{task}")
         noise = f"_noise{cfg.env_action_noise:g}" if cfg.env_action_noise else ""
-        runs = Path("runs/bench_kinetix") / (args.preset + noise) / task.replace("/", "_")
+        runs = Path(args.runs) / (args.preset + noise) / task.replace("/", "_")
         results = compare.run_methods(tcfg, args.methods, runs, workers=args.workers, ray_address=args.ray_address,
                                   batch_methods=args.batch_methods)
         s = compare.summarise("kinetix", tcfg, results, None)
