@@ -185,21 +185,22 @@ class DemoTask:
 
 
 DEMO_TASKS = {
-    # The shipped swimmer policy keeps 0.4 success at d = 4 only with RTC (0 without), so the demo
-    # compares the RTC variants: DSRL's stale s_{t-d} against ARLI's full state. The env's action
-    # noise 0.1 (RTC's benchmark) makes the level's episodes differ, so success is a rate per seed.
-    "kinetix": DemoTask("cpu_kinetix", ("dsrl_rtc", "arli_rtc"), 4_000, 2_000, ("--env-action-noise", "0.1")),
+    # The paper's central comparison, without RTC: naive asynchronous DSRL on the stale s_{t-d}
+    # against ARLI's full state, from the shipped swimmer policy, whose naive asynchronous execution
+    # keeps some success at d = 4. cpu_kinetix runs the env with RTC's action noise 0.1, so success
+    # is a rate per seed; on a CPU the two methods train in two processes, one core each.
+    "kinetix": DemoTask("cpu_kinetix", ("dsrl", "arli"), 6_000, 1_500),
     "toy": DemoTask("cpu_toy", ("dsrl", "arli"), 20_000, 4_000),
 }
 
 
 @dataclasses.dataclass(frozen=True)
 class Demo:
-    """The embedded default: ARLI vs async DSRL, both with RTC, on kinetix/l/mjc_swimmer (or the toy task)."""
+    """The embedded default: ARLI vs naive async DSRL (no RTC) on kinetix/l/mjc_swimmer at d = 4 (or the toy task)."""
 
     task: Literal["kinetix", "toy"] = "kinetix"
-    """`kinetix`: the shipped mjc_swimmer base policy, preset cpu_kinetix, with RTC and the env's
-    action noise 0.1; `toy`: preset cpu_toy."""
+    """`kinetix`: the shipped mjc_swimmer base policy, preset cpu_kinetix (the env's action noise
+    0.1); `toy`: preset cpu_toy."""
     out_dir: str | None = None
     """Where runs, summary.json and summary.png go (default runs/demo/<task>)."""
     env_steps: int | None = None

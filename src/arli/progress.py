@@ -2,7 +2,8 @@
 
 Under `nohup`, in CI or piped into a log, rich draws nothing useful; there `track` prints one line
 (`[name] 12/40 (30%) <info> elapsed 1m 05s, eta 2m 31s`) at most every `interval_s` seconds
-(`ARLI_PROGRESS_INTERVAL`, default 30) and at the end, flushed, so `tail -f` shows it.
+(`ARLI_PROGRESS_INTERVAL`, default 30) and at the end, flushed, so `tail -f` shows it. Processes
+that share a terminal with others (sweep workers) set `ARLI_PROGRESS_PLAIN` to print lines too.
 """
 
 from __future__ import annotations
@@ -57,7 +58,8 @@ def track(name: str, total: int, completed: int = 0, enabled: bool = True, inter
           terminal: bool | None = None) -> Iterator[Tracker]:
     """A progress display for `total` units of work, `completed` already done (a resumed job)."""
     interval = float(os.environ.get("ARLI_PROGRESS_INTERVAL", 30.0)) if interval_s is None else interval_s
-    terminal = sys.stdout.isatty() if terminal is None else terminal
+    if terminal is None:  # worker processes sharing a terminal print lines, not bars over each other
+        terminal = sys.stdout.isatty() and not os.environ.get("ARLI_PROGRESS_PLAIN")
     if not enabled:
         yield Tracker(name, total, completed, float("inf"), quiet=True)
         return

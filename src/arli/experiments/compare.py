@@ -58,6 +58,7 @@ def _exit_with_parent(parent: int, counter=None, cores: tuple[int, ...] = ()) ->
     (results/kinetix/throughput.json)."""
     import threading
 
+    os.environ["ARLI_PROGRESS_PLAIN"] = "1"  # progress lines, not rich bars drawn over each other
     if cores and counter is not None:
         with counter.get_lock():
             i = counter.value
@@ -124,7 +125,7 @@ def run_methods(
         pin = cores if pin_cores and workers <= len(cores) else ()  # one core per worker, when there are enough
         with cf.ProcessPoolExecutor(workers, mp_context=ctx, initializer=_exit_with_parent,
                                     initargs=(os.getpid(), ctx.Value("i", 0), pin)) as pool:
-            futures = {pool.submit(_finetune_group, c, dirs, resume, False): i for i, (c, dirs) in enumerate(jobs)}
+            futures = {pool.submit(_finetune_group, c, dirs, resume, progress): i for i, (c, dirs) in enumerate(jobs)}
             for fut in cf.as_completed(futures):
                 report(groups[futures[fut]], fut.result())
     return {m: results[m] for m in methods}
