@@ -161,7 +161,8 @@ def main() -> None:
             "methods": {m: {k: r[k] for k in ("base_success", "base_success_per_seed", "base_noise", "final_success_mean", "final_success_stderr",
                                                "final_success_per_seed", "train_success_per_seed", "curve", "train_curve",
                                                "final_success_sampled_mean", "final_success_sampled_stderr",
-                                               "final_success_sampled_per_seed", "curve_sampled") if k in r}
+                                               "final_success_sampled_per_seed", "curve_sampled", "successes_per_hour_mean",
+                                               "successes_per_hour_per_seed") if k in r}
                         for m, r in s["methods"].items()},
         }
         _derive(summary["tasks"][task])

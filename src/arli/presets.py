@@ -64,6 +64,9 @@ class FinetuneConfig:
     """Replay capacity in latent transitions."""
     seeds: tuple[int, ...] = (0,)
     """Run seeds; all are trained together in one vmapped program."""
+    control_hz: float = 50.0
+    """Control rate at which the simulated env steps are counted as robot time, for the paper's
+    successes-per-hour estimate (`train/successes_per_hour`; the runtime's default rate)."""
 
     def __post_init__(self):
         if self.num_envs < 1 or self.eval_episodes < 1 or not self.seeds:

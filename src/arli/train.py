@@ -28,6 +28,7 @@ from arli.data import replay
 from arli.envs import registry
 from arli.envs.base import Env
 from arli.methods import get_method
+from arli.metrics import successes_per_hour
 from arli.policies import flow
 from arli.rollout import simulate as sim
 
@@ -44,7 +45,12 @@ class TrainState:
     transitions: jax.Array
     episodes: jax.Array
     successes: jax.Array
+    episode_steps: jax.Array  # [N] steps of each environment's current episode so far
+    recent: replay.ReplayBuffer  # the last RECENT_EPISODES ended episodes: {"steps", "success"}
 
+
+RECENT_EPISODES = 20
+"""Ended training episodes kept for the successes-per-hour estimate (the paper's window)."""
 
 RESUMABLE_CHANGES = ("env_steps",)
 """Config fields a resumed run may change (extending its budget); everything else must match."""
@@ -108,7 +114,9 @@ def init_state(cfg: presets.FinetuneConfig, env: Env, spec: sim.RolloutSpec, see
     buffer = replay.create(example, cfg.buffer_capacity)
     carries = jax.vmap(lambda k: sim.init_carry(env, spec, k))(jax.random.split(k_env, cfg.num_envs))
     z = jnp.zeros(4, jnp.int32)  # four distinct counters (a donated state may not alias its leaves)
-    return TrainState(agent, buffer, carries, k_run, z[0], z[1], z[2], z[3])
+    recent = replay.create({"steps": jnp.int32(0), "success": jnp.bool_(False)}, RECENT_EPISODES)
+    return TrainState(agent, buffer, carries, k_run, z[0], z[1], z[2], z[3],
+                      jnp.zeros((cfg.num_envs,), jnp.int32), recent)
 
 
 def collect(env: Env, spec: sim.RolloutSpec, policy: flow.FlowPolicy, act_mode: sim.ActMode, ts: TrainState,
@@ -122,8 +130,11 @@ def collect(env: Env, spec: sim.RolloutSpec, policy: flow.FlowPolicy, act_mode: 
     if spec.residual:  # [N, L] per-step transitions -> [N * L]
         trans, valid = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), (trans, valid))
     buffer = replay.add(ts.buffer, trans, valid)
+    steps = ts.episode_steps + stats["env_steps"]  # [N]
+    recent = replay.add(ts.recent, {"steps": steps, "success": stats["successes"]}, stats["episodes"])
     ts = ts.replace(
-        buffer=buffer, carries=carries, rng=rng,
+        buffer=buffer, carries=carries, rng=rng, recent=recent,
+        episode_steps=jnp.where(stats["episodes"], 0, steps),
         env_steps=ts.env_steps + stats["env_steps"].sum(),
         transitions=ts.transitions + valid.sum(),
         episodes=ts.episodes + stats["episodes"].sum(),
@@ -334,7 +345,8 @@ def finetune_batch(cfgs, run_dirs, resume: bool = False, progress: bool = True) 
         for r in runs:
             b = base[r.rows].tolist()
             first = {"eval/success": b, "eval/base_success": b, "eval/base_success_normal": normal[r.rows].tolist()}
-            r.history = [_record(0, r.take(ts), first | ({"eval/success_sampled": b} if cfg.eval_sampled else {}))]
+            r.history = [_record(0, r.take(ts), first | ({"eval/success_sampled": b} if cfg.eval_sampled else {}),
+                                 control_hz=cfg.control_hz)]
     for r in runs:
         checkpoint.write_jsonl(r.metrics, r.history)
 
@@ -360,7 +372,7 @@ def finetune_batch(cfgs, run_dirs, resume: bool = False, progress: bool = True) 
                     m["eval/success"] = succ[r.rows].tolist()
                     if cfg.eval_sampled:
                         m["eval/success_sampled"] = sampled[r.rows].tolist()
-                    rec = _record(done_iters, r.take(ts), m, r.history[-1] if r.history else None)
+                    rec = _record(done_iters, r.take(ts), m, r.history[-1] if r.history else None, cfg.control_hz)
                     r.history.append(rec)
                     checkpoint.append_jsonl(r.metrics, rec)
                 save(ts, done_iters)
@@ -391,6 +403,7 @@ def _summary(run: _Run, batch: list[str], digest: str, wall_s: float) -> dict:
         **({"base_success_normal": h[0]["eval/base_success_normal"]} if "eval/base_success_normal" in h[0] else {}),
         "base_policy_sha256": digest,
         "train_success": h[-1]["train/cumulative_episode_success"],
+        "successes_per_hour": h[-1].get("train/successes_per_hour"),
         "curve": _curve(h, "eval/success"),
         "train_curve": _curve(h, "train/episode_success"),
         **({"final_success_sampled": h[-1]["eval/success_sampled"], "curve_sampled": _curve(h, "eval/success_sampled")}
@@ -416,9 +429,19 @@ def _stderr(x) -> float:
     return float(x.std(ddof=1) / np.sqrt(len(x))) if len(x) > 1 else 0.0
 
 
-def _record(iteration: int, ts: TrainState, metrics: dict[str, Any], prev: dict | None = None) -> dict[str, Any]:
+def _successes_per_hour(ts: TrainState, control_hz: float) -> list[float]:
+    """Per run, the paper's successes per hour over the last RECENT_EPISODES ended training episodes,
+    their durations taken at the control rate `control_hz`."""
+    size = np.asarray(ts.recent.size)
+    steps, ok = np.asarray(ts.recent.data["steps"]), np.asarray(ts.recent.data["success"])
+    return [successes_per_hour(steps[i, :n] / control_hz, ok[i, :n]) for i, n in enumerate(size)]
+
+
+def _record(iteration: int, ts: TrainState, metrics: dict[str, Any], prev: dict | None = None,
+            control_hz: float = 50.0) -> dict[str, Any]:
     """One metrics row per seed; `train/episode_success` is the success rate of the training
-    episodes that ended since `prev` (the previous row), None for a seed where none ended."""
+    episodes that ended since `prev` (the previous row), None for a seed where none ended;
+    `train/successes_per_hour` the paper's throughput over the last 20 ended episodes."""
     steps, episodes, successes = (np.asarray(x) for x in (ts.env_steps, ts.episodes, ts.successes))
     prev_e = np.asarray((prev or {}).get("train/episodes", np.zeros_like(episodes)))
     prev_s = np.asarray((prev or {}).get("train/successes", np.zeros_like(successes)))
@@ -432,6 +455,7 @@ def _record(iteration: int, ts: TrainState, metrics: dict[str, Any], prev: dict 
         "train/successes": successes.tolist(),
         "train/cumulative_episode_success": (successes / np.maximum(episodes, 1)).tolist(),
         "train/episode_success": [float(x) if w > 0 else None for x, w in zip((successes - prev_s) / np.maximum(window, 1), window)],
+        "train/successes_per_hour": _successes_per_hour(ts, control_hz),
     }
     rec.update(metrics)
     return json.loads(json.dumps(rec, default=float))

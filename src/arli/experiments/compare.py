@@ -147,6 +147,9 @@ def summarise(benchmark: str, cfg: presets.FinetuneConfig, results: dict, base_b
             "curve": r["curve"],
             "train_curve": r.get("train_curve", []),
         }
+        if r.get("successes_per_hour") is not None:
+            methods[m] |= {"successes_per_hour_mean": float(np.mean(r["successes_per_hour"])),
+                           "successes_per_hour_per_seed": [float(x) for x in r["successes_per_hour"]]}
         if "final_success_sampled" in r:
             methods[m] |= {"final_success_sampled_mean": float(np.mean(r["final_success_sampled"])),
                            "final_success_sampled_stderr": stderr(r["final_success_sampled"]),
