@@ -13,7 +13,7 @@ import tyro
 from arli.config import ConfigError
 from arli.presets import FinetuneConfig
 from arli.pretrain.kinetix import PretrainConfig
-from arli.runtime.cli import RobotArgs, Serve, robot, serve
+from arli.runtime.cli import Online, RobotArgs, Serve, online, robot, serve
 
 
 @dataclasses.dataclass(frozen=True)
@@ -270,6 +270,7 @@ COMMANDS = {
     "plot": (Plot, _plot),
     "serve": (Serve, serve),
     "robot": (RobotArgs, robot),
+    "online": (Online, online),
 }
 
 

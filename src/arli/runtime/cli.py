@@ -1,17 +1,21 @@
-"""`arli serve` (a base policy behind the policy server) and `arli robot` (the engine at the wall clock
-against a simulated robot, with the policy in this process or behind `arli serve`)."""
+"""`arli serve` (a base policy behind the policy server), `arli robot` (the engine at the wall clock
+against a simulated robot, with the policy in this process or behind `arli serve`) and `arli online`
+(online RL at the wall clock: the robot loop as actor, SAC in a learner process; resumable)."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal, Union
+
+import tyro
 
 from arli.config import ConfigError, Timing
 from arli.envs import registry
 from arli.policies import flow
 from arli.rollout import simulate as sim
+from arli.runtime import online as online_
 
 
 @dataclasses.dataclass(frozen=True)
@@ -123,3 +127,32 @@ def robot(args: RobotArgs) -> dict:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(report, indent=1) + "\n")
     return report
+
+
+OnlinePreset = Union[tuple(  # one subcommand per preset; its fields override the preset's values
+    Annotated[online_.OnlineConfig, tyro.conf.subcommand(name.replace("_", "-"), default=cfg,
+                                                         description=(online_.PRESET_DOCS.get(name, name)))]
+    for name, cfg in online_.PRESETS.items())]
+
+
+@dataclasses.dataclass(frozen=True)
+class Online:
+    """Online RL at the wall clock: robot loop (actor) + SAC learner process; resumable from its directory."""
+
+    config: tyro.conf.OmitSubcommandPrefixes[OnlinePreset] = online_.PRESETS["paper_real"]
+    """The run configuration: a preset (paper-real, kinetix-real, debug-toy), then its overrides."""
+    run_dir: str | None = None
+    """Run directory (default runs/online/<env>_<method>)."""
+    resume: bool = False
+    """Continue the run in run_dir: its learner checkpoint and every recorded episode."""
+
+
+def online(args: Online) -> dict:
+    """Run one actor session with its learner; print the summary's headline."""
+    c = args.config
+    run_dir = args.run_dir or f"runs/online/{c.env.replace('/', '_')}_{c.method}"
+    s = online_.run_online(c, run_dir, resume=args.resume)
+    print(json.dumps({k: s[k] for k in ("method", "episode/count", "episode/successes", "episode/successes_per_hour_last20")}
+                     | {"learner/gradient_steps": s["learner"].get("gradient_steps")}))
+    print(f"run directory: {run_dir}")
+    return s

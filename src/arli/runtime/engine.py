@@ -118,7 +118,9 @@ class Engine:
             raise ConfigError(f"act_mode={act_mode!r} needs a trained agent; use 'base' or 'warmup' without one")
         self.spec, self.timing, self.backend, self.agent = spec, spec.timing, backend, agent
         self.A = m.action_dim
-        self._pi = make_pi_rl(spec, act_mode, self.A)
+        self.act_mode = act_mode
+        self._pis = {act_mode: make_pi_rl(spec, act_mode, self.A)}
+        self._pi = self._pis[act_mode]
         self._rl_state = jax.jit(functools.partial(sim.rl_state, spec))
         T = self.timing
         self._prefix = None
@@ -130,6 +132,15 @@ class Engine:
         self.episode = -1
         self._lock = threading.RLock()
         self.start_episode(np.zeros(self.A, np.float32))
+
+    def set_policy(self, agent: sac.SACAgent | None, act_mode: sim.ActMode) -> None:
+        """Swap pi_rl's parameters and act mode between decisions (an online actor after a sync);
+        each act mode's program is built once."""
+        if act_mode in ("policy", "mean") and agent is None:
+            raise ConfigError(f"act_mode={act_mode!r} needs a trained agent; use 'base' or 'warmup' without one")
+        if act_mode not in self._pis:
+            self._pis[act_mode] = make_pi_rl(self.spec, act_mode, self.A)
+        self.agent, self.act_mode, self._pi = agent, act_mode, self._pis[act_mode]
 
     # ---- episode state ---------------------------------------------------------------------
     def start_episode(self, hold: np.ndarray) -> None:

@@ -31,7 +31,7 @@ import math
 import sys
 import threading
 import time
-from typing import Any
+from typing import Any, Callable
 
 import jax
 import numpy as np
@@ -176,8 +176,13 @@ class Runtime:
         self._root = jax.random.PRNGKey(config.seed)
         self._n_decisions = 0
         self._lock = threading.Lock()
+        self.param_version = 0  # which pi_rl parameters decide (an online actor's `between_decisions` sets it)
 
     # ---- inference worker ----------------------------------------------------------------------
+    def between_decisions(self) -> None:
+        """Called by the worker before each decision, never during one (an online actor pulls new
+        pi_rl parameters here); nothing by default."""
+
     def _worker(self) -> None:
         try:
             self._work()
@@ -189,6 +194,7 @@ class Runtime:
         T, eng, clock = self.T, self.engine, self.clock
         episode, j = -1, 0
         while not clock.stop:
+            self.between_decisions()
             if clock.episode != episode:
                 episode, j = clock.episode, 0
             if not clock.wait_for(episode, schedule.backbone_obs_step(T, j)):
@@ -201,8 +207,9 @@ class Runtime:
             if not clock.wait_for(episode, schedule.rl_obs_step(T, j)):
                 continue
             t_rl = clock.t  # the freshest observation
+            obs_rl = self.history[t_rl]
             inter, guidance = eng.prepare(j, self.robot.hold())
-            s_rl = eng.rl_state(obs_b, inter, self.history[t_rl])
+            s_rl = eng.rl_state(obs_b, inter, obs_rl)
             self._n_decisions += 1
             w = eng.choose_w(s_rl, jax.random.fold_in(self._root, self._n_decisions))
             chunk = eng.denoise(ctx, w, guidance)
@@ -211,7 +218,10 @@ class Runtime:
                 with self._lock:
                     self.decisions.append(dict(episode=episode, j=j, backbone_step=s_b, rl_step=t_rl, ready_step=ready,
                                                due_step=schedule.chunk_ready_step(T, j), s_rl=np.asarray(s_rl),
-                                               w=np.asarray(w)))
+                                               w=np.asarray(w), obs_b=np.asarray(obs_b), intermediate=inter,
+                                               obs_rl=np.asarray(obs_rl), param_version=self.param_version,
+                                               latency_ms={s: eng.latency_ms[s][-1] for s in STAGES},
+                                               wall_time=time.time()))
             j += 1
 
     # ---- control loop --------------------------------------------------------------------------
@@ -280,7 +290,8 @@ class Runtime:
             s_next = np.asarray(self.engine.rl_state(obs_b, inter, last.obs))
             r, m = latent_reward(spec, disc, last.success, True, last.truncated, gained(a["rl_step"], None))
             trans.append(sim.make_transition(a["s_rl"], a["w"], r, m, disc, s_next))
-        self.episodes.append(dict(episode=episode, steps=last.step, done=last.done, success=last.success, transitions=trans))
+        self.episodes.append(dict(episode=episode, steps=last.step, done=last.done, success=last.success, transitions=trans,
+                                  num_transitions=len(trans), decisions=ds))
 
     # ---- phases --------------------------------------------------------------------------------
     def calibrate(self, calls: int, origin: float, g_start: int) -> tuple[dict[str, list[int]], int]:
@@ -371,7 +382,7 @@ class Runtime:
             "H": self.T.H,
             "e": self.T.e,
             "max_action_jump": {k: (max(v) if v else 0.0) for k, v in jumps.items()},
-            "transitions": sum(len(e["transitions"]) for e in self.episodes),
+            "transitions": sum(e["num_transitions"] for e in self.episodes),
         }
 
 
@@ -384,10 +395,13 @@ def _warm(engine: Engine, obs: np.ndarray) -> None:
 
 
 def run(robot: Robot, backend: BasePolicy, spec: sim.RolloutSpec, config: RealtimeConfig = RealtimeConfig(),
-        agent: sac.SACAgent | None = None, act_mode: sim.ActMode = "base") -> tuple[dict, Runtime]:
+        agent: sac.SACAgent | None = None, act_mode: sim.ActMode = "base",
+        make_runtime: Callable[[Robot, Engine, RealtimeConfig], Runtime] = Runtime) -> tuple[dict, Runtime]:
     """Warm up, measure d and d_rl (unless given), then run at the wall clock for
     `config.duration_s`; returns the report (the calibration's ticks consumed and latencies under
-    "calibration") and the runtime (played ticks, decisions, episodes with their transitions)."""
+    "calibration") and the runtime (played ticks, decisions, episodes with their transitions).
+    `make_runtime` builds the runtime once the engine (with the delays used) exists, before the
+    first episode starts (an online actor subclasses `Runtime` and starts its learner there)."""
     backend.warmup(spec.rtc.beta if spec.rtc is not None else None)
     obs0 = robot.observe().obs
     switch = sys.getswitchinterval()
@@ -410,9 +424,9 @@ def run(robot: Robot, backend: BasePolicy, spec: sim.RolloutSpec, config: Realti
         engine = Engine(dataclasses.replace(spec, timing=realtime_timing(spec.timing, d, d_rl, config.rate_hz)),
                         backend, agent, act_mode)
         _warm(engine, obs0)
+        rt = make_runtime(robot, engine, config)
         robot.reset()
         engine.start_episode(robot.hold())
-        rt = Runtime(robot, engine, config)
         g = max(g, math.ceil((time.perf_counter() + 0.01 - origin) / P))
         before = robot.stats() if hasattr(robot, "stats") else {}
         out = rt.run(origin, g, int(round(config.duration_s * config.rate_hz)))

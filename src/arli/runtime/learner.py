@@ -1,0 +1,402 @@
+"""The online learner: noise-space SAC updates on the episodes the actor records (DESIGN.md sections
+5 and 8).
+
+The recorded episodes (`arli.runtime.episodes`, one atomic file each) are the source of truth; the
+learner's replay buffer is a cache of them. It polls `<run_dir>/episodes/`, adds every episode it
+has not seen to the buffer (in index order), and trains in three phases:
+
+1. warm-up: fewer than `warmup_transitions` transitions; no updates (the actor plays warm-up noise);
+2. offline: `offline_steps` gradient steps on what was collected (the paper's real-world recipe:
+   1,200 transitions, then 24,000 steps), then pi_rl is published;
+3. online: `utd` gradient steps per transition recorded since the online phase began, run in
+   blocks of `block_steps` (one compiled program); pi_rl's parameters are published after each block.
+
+The checkpoint (`<run_dir>/learner/checkpoint.msgpack`, atomic) holds the agent, the filled rows of
+the buffer, the key and the names of the episodes in the buffer. It is written when the online phase
+begins, every `checkpoint_every_s` and when the learner stops. A learner killed at any moment
+(SIGKILL) restarts from it and adds the episodes recorded after it: no transition is lost or added
+twice. Transitions past `buffer_capacity` overwrite the oldest, as in any ring buffer.
+
+A publication is a message dict: `session` (changes when a learner starts), `version` (its count of
+publications, kept across restarts), `params` (pi_rl's actor leaves as numpy, None before the online
+phase), `phase`, `gradient_steps`, `transitions`, `episodes`. Actors take the newest one.
+
+Processes: `learner_process` is the entry point of a local learner (multiprocessing, spawn context;
+it sends messages on a queue of size 1 and stops on an event); `RayLearner` is the same shell as a
+Ray actor (`arli.runtime.online` makes it remote only when a Ray address is given).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import queue
+import threading
+import time
+import uuid
+from pathlib import Path
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from arli import checkpoint
+from arli.agents import dsrl, sac
+from arli.config import ConfigError
+from arli.data import replay
+from arli.rollout import simulate as sim
+from arli.runtime import episodes
+
+PHASES = ("warmup", "offline", "online")
+
+
+@dataclasses.dataclass(frozen=True)
+class LearnerConfig:
+    """How the online learner trains pi_rl (defaults: the paper's real-world table, DESIGN.md section 9)."""
+
+    sac: sac.SACConfig = dsrl.PAPER_REAL_SAC
+    """Noise-space SAC hyperparameters (real world: 3 x 128, 10 critics, UTD 20, b_w 0.5)."""
+    warmup_transitions: int = 1200
+    """Transitions recorded with warm-up noise before any gradient step (real world: 1,200)."""
+    offline_steps: int = 24_000
+    """Gradient steps on the warm-up data before pi_rl is published (real world: 24,000)."""
+    buffer_capacity: int = 200_000
+    """Replay capacity in latent transitions (older ones are overwritten beyond it)."""
+    block_steps: int = 20
+    """Gradient steps per compiled call; parameters are published after each block."""
+    checkpoint_every_s: float = 60.0
+    """Seconds between checkpoints (also written when the online phase begins and at the end)."""
+    poll_s: float = 0.05
+    """Seconds between looks at the episode directory while there is nothing to train on."""
+    log_every_s: float = 5.0
+    """Seconds between rows of learner/metrics.jsonl."""
+    seed: int = 0
+    """Seed of the agent's initialisation and of the minibatch keys."""
+
+    def __post_init__(self):
+        if self.warmup_transitions < 1:
+            raise ConfigError(f"warmup_transitions must be >= 1 (updates sample the buffer), got {self.warmup_transitions}")
+        if self.offline_steps < 0 or self.block_steps < 1:
+            raise ConfigError(f"need offline_steps >= 0 and block_steps >= 1, got {self.offline_steps}, {self.block_steps}")
+        if self.buffer_capacity < self.warmup_transitions:
+            raise ConfigError("buffer_capacity is below warmup_transitions; raise --learner.buffer-capacity")
+        if min(self.checkpoint_every_s, self.poll_s, self.log_every_s) <= 0:
+            raise ConfigError("checkpoint_every_s, poll_s and log_every_s must be > 0")
+
+
+RESUMABLE_CHANGES = ("block_steps", "checkpoint_every_s", "poll_s", "log_every_s")
+"""Learner fields a resumed run may change; the rest must match its checkpoint."""
+
+
+@dataclasses.dataclass
+class Progress:
+    """The learner's counters (saved in the checkpoint's meta)."""
+
+    episodes: list[str] = dataclasses.field(default_factory=list)
+    """Names of the episode files in the buffer, in the order they were added."""
+    transitions: int = 0
+    """Transitions added to the buffer."""
+    gradient_steps: int = 0
+    """SAC gradient steps taken (offline and online)."""
+    offline_steps: int = 0
+    """Gradient steps of the offline phase taken."""
+    online_start: int | None = None
+    """Transitions in the buffer when the online phase began (None: not yet)."""
+    online_steps: int = 0
+    """Gradient steps of the online phase taken."""
+    version: int = 0
+    """Publications of pi_rl so far."""
+
+
+def due(cfg: LearnerConfig, p: Progress) -> tuple[str, int]:
+    """The phase and the gradient steps owed now (module docstring): 0 in warm-up, the rest of
+    `offline_steps` offline, `utd * (transitions - online_start) - online_steps` online."""
+    if p.online_start is None:
+        if p.transitions < cfg.warmup_transitions:
+            return "warmup", 0
+        if p.offline_steps < cfg.offline_steps:
+            return "offline", cfg.offline_steps - p.offline_steps
+        return "online", 0  # the offline phase is over: the online phase begins now
+    return "online", max(0, cfg.sac.utd * (p.transitions - p.online_start) - p.online_steps)
+
+
+def bucket(n: int) -> int:
+    """Padded batch length for adding n transitions (a power of two >= 16: few compiled programs)."""
+    return max(16, 1 << max(0, (n - 1).bit_length()))
+
+
+def example_transition(obs_dim: int, w_dim: int) -> dict:
+    """One zero transition of the latent MDP (the buffer's row layout)."""
+    z = lambda *s: jnp.zeros(s, jnp.float32)
+    return sim.make_transition(z(obs_dim), z(w_dim), z(), z(), z(), z(obs_dim))
+
+
+def actor_leaves(agent: sac.SACAgent) -> list[np.ndarray]:
+    """pi_rl's actor parameters as numpy leaves (what is published)."""
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves(agent.actor)]
+
+
+def with_actor_leaves(agent: sac.SACAgent, leaves: list[np.ndarray]) -> sac.SACAgent:
+    """`agent` acting with published actor leaves (shapes checked)."""
+    old, treedef = jax.tree_util.tree_flatten(agent.actor)
+    if len(old) != len(leaves) or any(np.shape(a) != np.shape(b) for a, b in zip(old, leaves)):
+        raise ValueError("published pi_rl parameters do not fit this actor's network; were actor and learner "
+                         "started with the same --learner.sac and delays?")
+    return agent.replace(actor=jax.tree_util.tree_unflatten(treedef, [jnp.asarray(x) for x in leaves]))
+
+
+def params_digest(leaves: list[np.ndarray] | None) -> float | None:
+    """A float that changes with the parameters (sum of |x| over all leaves)."""
+    return None if leaves is None else float(sum(np.abs(np.asarray(x, np.float64)).sum() for x in leaves))
+
+
+class Learner:
+    """The learner's state and its loop (module docstring)."""
+
+    def __init__(self, cfg: LearnerConfig, run_dir: str | Path, obs_dim: int, w_dim: int):
+        self.cfg, self.run_dir, self.obs_dim, self.w_dim = cfg, Path(run_dir), int(obs_dim), int(w_dim)
+        self.dir = self.run_dir / "learner"
+        self.ckpt = self.dir / "checkpoint.msgpack"
+        self.metrics_path = self.dir / "metrics.jsonl"
+        root = jax.random.PRNGKey(cfg.seed)
+        self.agent = sac.create(jax.random.fold_in(root, 0), cfg.sac, self.obs_dim, self.w_dim)
+        self.buffer = replay.create(example_transition(self.obs_dim, self.w_dim), cfg.buffer_capacity)
+        self.rng = jax.random.fold_in(root, 1)
+        self.progress = Progress()
+        self.session = uuid.uuid4().hex[:12]
+        self.restored: dict | None = None  # meta of the checkpoint this learner started from
+        self.last_metrics: dict[str, float] = {}
+        self._seen: set[str] = set()
+        self._t_ckpt = self._t_log = time.monotonic()
+        self._t0, self._steps0 = time.monotonic(), 0
+
+    # ---- state -------------------------------------------------------------------------------
+    def _tree(self) -> dict:
+        return {"agent": self.agent, "buffer": self.buffer, "rng": self.rng}
+
+    def save(self) -> None:
+        """Atomically checkpoint the agent, the buffer's filled rows, the key and the progress."""
+        rows = int(self.buffer.size)
+        data = jax.tree_util.tree_map(lambda x: x[:rows], self.buffer.data)
+        tree = {"agent": self.agent, "buffer": self.buffer.replace(data=data), "rng": self.rng}
+        meta = {"progress": dataclasses.asdict(self.progress), "buffer_rows": rows, "obs_dim": self.obs_dim,
+                "w_dim": self.w_dim, "session": self.session, "saved_at": time.time()}
+        checkpoint.save(self.ckpt, tree, meta, config=self.cfg)
+        self._t_ckpt = time.monotonic()
+
+    def open(self) -> bool:
+        """Restore the checkpoint if there is one (True) and check it fits this run."""
+        if not self.ckpt.exists():
+            return False
+        meta = checkpoint.read_meta(self.ckpt)
+        if (meta.get("obs_dim"), meta.get("w_dim")) != (self.obs_dim, self.w_dim):
+            raise ConfigError(
+                f"{self.ckpt} holds pi_rl for s_rl of size {meta.get('obs_dim')} and w of size {meta.get('w_dim')}, this "
+                f"run has {self.obs_dim} and {self.w_dim}: resume with the delays (d) and method it was recorded with "
+                "(see timing.json beside it) or start a new run directory")
+        rows = int(meta.get("buffer_rows", 0))
+        full = self._tree()
+        trimmed = {**full, "buffer": self.buffer.replace(data=jax.tree_util.tree_map(lambda x: x[:rows], self.buffer.data))}
+        tree, meta = checkpoint.load(self.ckpt, trimmed, config=self.cfg, may_differ=RESUMABLE_CHANGES)
+        data = jax.tree_util.tree_map(lambda z, x: z.at[:rows].set(x), self.buffer.data, tree["buffer"].data)
+        self.agent, self.rng = tree["agent"], tree["rng"]
+        self.buffer = tree["buffer"].replace(data=data)
+        self.progress = Progress(**{**meta["progress"], "episodes": list(meta["progress"]["episodes"])})
+        self._seen = set(self.progress.episodes)
+        self.restored = meta
+        return True
+
+    # ---- data ----------------------------------------------------------------------------------
+    def _add(self, trans: dict[str, np.ndarray]) -> None:
+        n = int(trans["rewards"].shape[0])
+        size = bucket(n)
+        padded = {k: np.concatenate([v, np.zeros((size - n,) + v.shape[1:], v.dtype)]) for k, v in trans.items()}
+        self.buffer = replay.add(self.buffer, padded, np.arange(size) < n)
+
+    def ingest(self) -> int:
+        """Add every recorded episode not yet in the buffer, by index; returns the transitions added."""
+        added = 0
+        for path in episodes.list_episodes(self.run_dir):
+            if path.name in self._seen:
+                continue
+            ep = episodes.read(path)
+            t = ep.transitions()
+            if t["obs"].shape[1:] != (self.obs_dim,) or t["actions"].shape[1:] != (self.w_dim,):
+                raise ConfigError(
+                    f"{path} has s_rl of size {t['obs'].shape[1:]} and w of size {t['actions'].shape[1:]}, the learner "
+                    f"trains on ({self.obs_dim},) and ({self.w_dim},): it was recorded with other delays or another "
+                    "method; keep one configuration per run directory")
+            if ep.num_transitions:
+                self._add(t)
+            self._seen.add(path.name)
+            self.progress.episodes.append(path.name)
+            self.progress.transitions += ep.num_transitions
+            added += ep.num_transitions
+        return added
+
+    # ---- training ------------------------------------------------------------------------------
+    def warm(self) -> None:
+        """Compile the update block (and a buffer insert) before the actor starts; nothing changes."""
+        jax.block_until_ready(sac.update_from_buffer(self.agent, self.buffer, self.rng, self.cfg.block_steps))
+        z = {k: np.zeros((bucket(1),) + np.shape(v), np.float32)
+             for k, v in example_transition(self.obs_dim, self.w_dim).items()}
+        jax.block_until_ready(replay.add(self.buffer, z, np.zeros(bucket(1), bool)))
+
+    def train_block(self, phase: str) -> dict[str, float]:
+        """One compiled block of `block_steps` gradient steps, counted in `phase`."""
+        self.rng, key = jax.random.split(self.rng)
+        self.agent, metrics = sac.update_from_buffer(self.agent, self.buffer, key, self.cfg.block_steps)
+        n = self.cfg.block_steps
+        p = self.progress
+        p.gradient_steps += n
+        if phase == "offline":
+            p.offline_steps += n
+        else:
+            p.online_steps += n
+        self.last_metrics = {f"learner/{k}": float(v) for k, v in metrics.items()}
+        return self.last_metrics
+
+    def step(self) -> tuple[str, bool]:
+        """Whatever is due now: start the online phase, or one block of updates; (phase, published)."""
+        phase, owed = due(self.cfg, self.progress)
+        p = self.progress
+        if phase == "online" and p.online_start is None:  # warm-up and offline steps are done
+            p.online_start = p.transitions
+            p.version += 1
+            self.save()
+            return phase, True
+        if owed <= 0:
+            return phase, False
+        self.train_block(phase)
+        if phase == "online":
+            p.version += 1
+            return phase, True
+        return phase, False
+
+    def message(self) -> dict[str, Any]:
+        """The current publication (module docstring)."""
+        p = self.progress
+        online = p.online_start is not None
+        return {"session": self.session, "version": p.version, "params": actor_leaves(self.agent) if online else None,
+                "phase": due(self.cfg, p)[0], "gradient_steps": p.gradient_steps, "transitions": p.transitions,
+                "episodes": len(p.episodes), "restored_episodes": len((self.restored or {}).get("progress", {}).get("episodes", [])),
+                "pid": os.getpid()}
+
+    def log(self, phase: str) -> None:
+        """Append one row to learner/metrics.jsonl."""
+        now = time.monotonic()
+        p = self.progress
+        rate = (p.gradient_steps - self._steps0) / max(now - self._t0, 1e-9)
+        rec = {"time": time.time(), "learner/phase": phase, "learner/gradient_steps": p.gradient_steps,
+               "learner/transitions": p.transitions, "learner/episodes": len(p.episodes), "learner/version": p.version,
+               "learner/buffer_size": int(self.buffer.size), "learner/updates_per_s": rate, **self.last_metrics}
+        self.dir.mkdir(parents=True, exist_ok=True)
+        checkpoint.append_jsonl(self.metrics_path, rec)
+        self._t_log = now
+
+    def run(self, stop: Callable[[], bool], publish: Callable[[dict | None], None]) -> dict:
+        """Ingest, train and publish until `stop()`; then add what was recorded, checkpoint and
+        return the progress. `publish(None)` retries a publication the actor has not taken yet."""
+        phase = due(self.cfg, self.progress)[0]
+        while not stop():
+            new = self.ingest()
+            phase, published = self.step()
+            if published or new:
+                publish(self.message())
+            else:
+                publish(None)
+            now = time.monotonic()
+            if now - self._t_log >= self.cfg.log_every_s:
+                self.log(phase)
+            if now - self._t_ckpt >= self.cfg.checkpoint_every_s:
+                self.save()
+            if not published and due(self.cfg, self.progress)[1] <= 0:
+                time.sleep(self.cfg.poll_s)
+        self.ingest()
+        self.save()
+        self.log(due(self.cfg, self.progress)[0])
+        return dataclasses.asdict(self.progress)
+
+
+class QueuePublisher:
+    """Publishes to a multiprocessing queue of size 1: a message the actor has not taken yet is
+    replaced by a newer one on the next try (every message carries the newest parameters)."""
+
+    def __init__(self, q):
+        self.q, self.pending = q, None
+
+    def __call__(self, msg: dict | None) -> None:
+        if msg is not None:
+            self.pending = msg
+        if self.pending is None:
+            return
+        try:
+            self.q.put_nowait(self.pending)
+            self.pending = None
+        except queue.Full:
+            pass
+
+
+def exit_with_parent(parent: int) -> None:
+    """Exit this process when the process that started it is gone (no orphaned learner)."""
+    def watch():
+        while True:
+            time.sleep(1.0)
+            if os.getppid() != parent:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="arli-parent-watch", daemon=True).start()
+
+
+def learner_process(cfg: LearnerConfig, run_dir: str, obs_dim: int, w_dim: int, out_q, stop_event,
+                    parent_pid: int, jax_cache_dir: str | None = None) -> None:
+    """Entry point of a local learner process: open, warm, say hello, run until `stop_event`."""
+    exit_with_parent(parent_pid)
+    if jax_cache_dir:
+        jax.config.update("jax_compilation_cache_dir", jax_cache_dir)
+    learner = Learner(cfg, run_dir, obs_dim, w_dim)
+    learner.open()
+    learner.ingest()
+    learner.warm()
+    publish = QueuePublisher(out_q)
+    publish(learner.message())  # hello: the actor starts once it has this
+    learner.run(stop_event.is_set, publish)
+    out_q.cancel_join_thread()  # exit even if the actor no longer reads (its checkpoint is written)
+
+
+class RayLearner:
+    """The learner as a Ray actor (made remote by `arli.runtime.online`): `run` trains in one thread
+    while `latest`, `put_episode` and `stop` are served in others (max_concurrency >= 3)."""
+
+    def __init__(self, cfg: LearnerConfig, run_dir: str, obs_dim: int, w_dim: int):
+        self.learner = Learner(cfg, run_dir, obs_dim, w_dim)
+        self.learner.open()
+        self.learner.ingest()
+        self.learner.warm()
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self._msg = self.learner.message()
+
+    def _publish(self, msg: dict | None) -> None:
+        if msg is not None:
+            with self._lock:
+                self._msg = msg
+
+    def run(self) -> dict:
+        """Train until `stop`; returns the progress."""
+        return self.learner.run(self._stop.is_set, self._publish)
+
+    def latest(self, have: tuple[str, int] | None = None) -> dict | None:
+        """The newest publication, or None if it is `have` (session, version)."""
+        with self._lock:
+            msg = self._msg
+        return None if have == (msg["session"], msg["version"]) else msg
+
+    def put_episode(self, name: str, data: bytes) -> bool:
+        """Store an episode the actor sent (its run directory may be on another machine)."""
+        return episodes.put(self.learner.run_dir, name, data)
+
+    def stop(self) -> None:
+        """Finish: the running `run` adds what was recorded, checkpoints and returns."""
+        self._stop.set()

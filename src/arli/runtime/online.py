@@ -1,0 +1,625 @@
+"""Online RL at the wall clock: the robot loop as actor, SAC in a learner process (DESIGN.md section 8).
+
+The actor is `arli.runtime.realtime` against a robot (here `SimulatedRobot`, behind a success
+`LabeledRobot`): its inference worker chooses every chunk's noise `w` with warm-up noise until the
+learner publishes pi_rl, then with pi_rl. Between two decisions, never during one, it takes the
+learner's newest publication (`OnlineRuntime.between_decisions`), so each chunk is decided by one
+set of parameters, recorded as the decision's `param_version`. Every episode is written atomically
+to `<run_dir>/episodes/` (`arli.runtime.episodes`) by a writer thread, off the control loop.
+
+The learner (`arli.runtime.learner`) runs in its own process: by default a local one (multiprocessing,
+spawn context; publications come back on a pipe, the run directory is shared), restarted from its
+checkpoint if it dies; with `ray_address` a Ray actor (it may run on another machine: the actor also
+sends it each episode file). The learner starts once the delays are known (measured or given), and
+the robot's first episode starts once the learner is ready.
+
+Run directory (`runs/online/<name>` by default; `arli online --resume` continues it):
+    config.json         the resolved `OnlineConfig`, package version, git commit
+    timing.json         H, e, d, d_rl, mode, rate the run was recorded with (a resume keeps them)
+    episodes/           one `<index>.npz` per episode: the source of truth
+    learner/            checkpoint.msgpack (agent + buffer), metrics.jsonl
+    actor/sessions.jsonl one report per session (timing, syncs, deadline misses)
+    summary.json        success per episode, successes per hour of the last 20, learner progress
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import multiprocessing as mp
+import os
+import queue
+import threading
+import time
+from pathlib import Path
+from typing import Any, Callable, Literal
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from arli import checkpoint
+from arli.agents import dsrl, sac
+from arli.agents.dsrl import NoiseConfig
+from arli.config import ConfigError, Timing
+from arli.methods import get_method
+from arli.rollout import simulate as sim
+from arli.runtime import episodes, learner as L, realtime
+from arli.runtime.labels import LabeledRobot, make_labeler
+from arli.runtime.robot import Observation
+
+
+@dataclasses.dataclass(frozen=True)
+class OnlineConfig:
+    """One online run on a robot (defaults: the paper's real-world learner table, DESIGN.md section 9)."""
+
+    env: str = "kinetix/l/mjc_swimmer"
+    """Task the simulated robot runs."""
+    env_action_noise: float = 0.0
+    """Gaussian action noise of a Kinetix level (RTC's benchmark: 0.1)."""
+    base_policy: str | None = None
+    """A flow policy file (default: the one shipped for --env)."""
+    backbone_latency_ms: float = 0.0
+    """Added to every encode: emulates a VLA backbone (80 ms at 50 Hz is d = 4)."""
+    method: Literal["sync", "dsrl", "dsrl_rtc", "arli_actions", "arli_state", "arli", "arli_rtc"] = "arli"
+    """How pi_rl acts (arli.methods): sync DSRL, async DSRL (+RTC), ARLI and its ablations."""
+    e: int = 4
+    """Execute horizon (actions used per chunk); H comes from the base policy."""
+    d: int | None = None
+    """Inference delay in control ticks (None: measured on the first session, then kept)."""
+    d_rl: int | None = None
+    """Ticks between pi_rl and the chunk being played (None: measured)."""
+    rate_hz: float = 50.0
+    """Control rate in Hz."""
+    duration_s: float = 600.0
+    """Wall-clock length of this session after calibration, in seconds."""
+    margin_ticks: int = 1
+    """Ticks added to the measured delays."""
+    calibration_calls: int = 20
+    """Inference calls timed to measure d and d_rl."""
+    noise: NoiseConfig = dsrl.PAPER_REAL_NOISE
+    """Noise parametrisation and warm-up noise (real world: N(0, 1) clipped to +-0.5)."""
+    rtc: sim.RTCConfig = sim.RTCConfig("exp", 10.0)
+    """RTC guidance of the *_rtc methods (real world: beta 10)."""
+    reward: Literal["dsrl", "sum"] = "dsrl"
+    """Latent-MDP reward: dsrl (-1 per chunk, 0 at success) or the summed env reward."""
+    gamma: float = 0.999
+    """Per-step discount (a chunk transition is discounted by gamma ** steps)."""
+    learner: L.LearnerConfig = L.LearnerConfig()
+    """SAC, warm-up and offline steps, buffer and checkpoints of the learner."""
+    labeler: Literal["env", "key", "callback"] = "env"
+    """Success from the env, a key press (s / f on stdin) or a Python callable (`run_online(success_fn=)`)."""
+    max_episode_s: float | None = None
+    """End an episode as a time-out after this many seconds (None: when the robot says so)."""
+    ray_address: str | None = None
+    """Run the learner as a Ray actor ("local", "auto", "ray://host:port"); None: a local process."""
+    learner_num_gpus: float = 0.0
+    """GPUs the Ray learner asks for."""
+    learner_restarts: int = 3
+    """Times a learner that dies is restarted from its checkpoint during a session."""
+    startup_timeout_s: float = 600.0
+    """Seconds to wait for the learner to be ready (its compilation included)."""
+    verbose: bool = True
+    """Print a line per episode."""
+    seed: int = 0
+    """Seed of the robot's env and of the actor's noise (each session draws its own from it)."""
+
+    def __post_init__(self):
+        if get_method(self.method).residual:
+            raise ConfigError("the online runtime steers noise (DSRL/ARLI); residual RL runs in the simulator only")
+        if (self.d is None) != (self.d_rl is None):
+            raise ConfigError("set both d and d_rl, or neither (both measured)")
+        if self.duration_s <= 0 or self.e < 1:
+            raise ConfigError(f"need duration_s > 0 and e >= 1, got {self.duration_s}, {self.e}")
+        if self.max_episode_s is not None and self.max_episode_s <= 0:
+            raise ConfigError(f"max_episode_s must be > 0 or None, got {self.max_episode_s}")
+
+
+RESUMABLE_CHANGES = ("duration_s", "labeler", "max_episode_s", "ray_address", "learner_num_gpus", "learner_restarts",
+                     "startup_timeout_s", "verbose", "calibration_calls", "margin_ticks",
+                     *(f"learner.{k}" for k in L.RESUMABLE_CHANGES))
+"""Fields a resumed run may change (`learner.*` as dotted names); everything else must match."""
+
+_DEBUG_SAC = sac.SACConfig(hidden=32, depth=2, num_critics=2, batch_size=32, utd=2, b_w=0.5)
+
+PRESETS: dict[str, OnlineConfig] = {
+    # The paper's real-world table: H 50 / e 20, d 10 / d_rl 7, RTC beta 10, 3 x 128 nets, UTD 20,
+    # b_w 0.5, warm-up 1,200 transitions of N(0, 1) clipped to 0.5, 24,000 offline steps. Needs a
+    # base policy with H = 50 (pass --base-policy); the delays are measured unless given.
+    "paper_real": OnlineConfig(e=20, learner=L.LearnerConfig()),
+    # The same learner recipe on the simulated Kinetix swimmer (shipped policy, H 8, e 4) with the
+    # env's action noise 0.1 and an emulated 60 ms backbone; the benchmark's setting.
+    "kinetix_real": OnlineConfig(env="kinetix/l/mjc_swimmer", env_action_noise=0.1, backbone_latency_ms=60.0, e=4,
+                                 rtc=sim.RTCConfig("exp", 5.0)),
+    # Seconds on the toy task: tiny nets, 16 warm-up transitions, 20 offline steps.
+    "debug_toy": OnlineConfig(env="toy", e=4, d=4, d_rl=1, duration_s=6.0, rtc=sim.RTCConfig("exp", 5.0),
+                              learner=L.LearnerConfig(sac=_DEBUG_SAC, warmup_transitions=16, offline_steps=20,
+                                                      buffer_capacity=10_000, block_steps=4, checkpoint_every_s=2.0,
+                                                      log_every_s=1.0)),
+}
+
+
+PRESET_DOCS = {
+    "paper_real": "the paper's real-world table (H 50 / e 20, 1,200 warm-up transitions clipped to 0.5, 24k offline steps)",
+    "kinetix_real": "the real-world learner recipe on the simulated Kinetix swimmer with a 60 ms emulated backbone",
+    "debug_toy": "seconds on the toy task (tiny nets, 16 warm-up transitions, 20 offline steps)",
+}
+"""One line per preset (the CLI's subcommand help)."""
+
+
+def get_preset(name: str) -> OnlineConfig:
+    """An online preset by name, with the list of names on error."""
+    if name not in PRESETS:
+        raise ConfigError(f"unknown online preset {name!r}; available: {', '.join(PRESETS)}")
+    return PRESETS[name]
+
+
+def online_spec(cfg: OnlineConfig, H: int) -> sim.RolloutSpec:
+    """The method's rollout spec with placeholder delays (the wall clock measures or sets them)."""
+    m = get_method(cfg.method)
+    if m.mode == "async" and cfg.e >= H:
+        raise ConfigError(f"e={cfg.e} leaves no room for a delay in a chunk of H={H} (async needs d + e <= H with d >= 1); "
+                          f"lower --e below {H} or use a base policy with longer chunks (the paper's real-world H is 50)")
+    d0 = 0 if m.mode == "sync" else min(cfg.e, H - cfg.e)
+    timing = Timing(H=H, e=cfg.e, d=d0, d_rl=0, mode=m.mode)
+    return sim.RolloutSpec(timing=timing, rl_state=m.rl_state, rtc=cfg.rtc if m.rtc else None, noise=cfg.noise,
+                           reward=cfg.reward, gamma=cfg.gamma, b_w=cfg.learner.sac.b_w)
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[prefix + k] = v
+    return out
+
+
+def check_resume(saved: dict, cfg: OnlineConfig) -> None:
+    """A ConfigError naming the fields that differ from the saved config (beyond RESUMABLE_CHANGES)."""
+    now = _flat(json.loads(json.dumps(dataclasses.asdict(cfg), default=str)))
+    old = _flat(json.loads(json.dumps(saved, default=str)))
+    diff = sorted(k for k in set(now) | set(old) if now.get(k) != old.get(k) and k not in RESUMABLE_CHANGES)
+    if diff:
+        raise ConfigError(f"this run directory was recorded with other settings ({', '.join(diff)} differ); resume with "
+                          "the same preset and overrides, or start a new --run-dir")
+
+
+# ---- learner handles (the actor's side) ------------------------------------------------------------
+class PipePublisher:
+    """The learner's side of the local pipe: a sender thread sends the newest message whenever the
+    pipe is free (a message not sent yet is replaced by a newer one)."""
+
+    def __init__(self, conn):
+        self.conn, self._msg = conn, None
+        self._cv = threading.Condition()
+        threading.Thread(target=self._send, name="arli-publish", daemon=True).start()
+
+    def __call__(self, msg: dict | None) -> None:
+        if msg is not None:
+            with self._cv:
+                self._msg = msg
+                self._cv.notify()
+
+    def _send(self) -> None:
+        while True:
+            with self._cv:
+                while self._msg is None:
+                    self._cv.wait()
+                msg, self._msg = self._msg, None
+            try:
+                self.conn.send(msg)
+            except OSError:  # the actor is gone
+                return
+
+
+def local_learner_main(cfg: L.LearnerConfig, run_dir: str, obs_dim: int, w_dim: int, conn, stop_event,
+                       parent_pid: int, jax_cache_dir: str | None) -> None:
+    """Entry point of the local learner process: open its checkpoint, add new episodes, compile,
+    send hello, train until `stop_event` (then add what was recorded and checkpoint)."""
+    L.exit_with_parent(parent_pid)
+    if jax_cache_dir:
+        jax.config.update("jax_compilation_cache_dir", jax_cache_dir)
+    lr = L.Learner(cfg, run_dir, obs_dim, w_dim)
+    lr.open()
+    lr.ingest()
+    lr.warm()
+    publish = PipePublisher(conn)
+    publish(lr.message())
+    lr.run(stop_event.is_set, publish)
+
+
+class LocalLearner:
+    """A learner in a local process (spawn context), restarted from its checkpoint when it dies."""
+
+    def __init__(self, cfg: L.LearnerConfig, run_dir: str | Path, max_restarts: int = 3):
+        self.cfg, self.run_dir, self.max_restarts = cfg, Path(run_dir), max_restarts
+        self.restarts = 0
+        self.error: str | None = None
+        self._ready = False
+        self._lock = threading.Lock()
+        self._stopping = threading.Event()
+        self.proc = self.conn = self.stop_event = None
+
+    def start(self, obs_dim: int, w_dim: int) -> None:
+        """Spawn the learner and a supervisor thread that restarts it."""
+        self._dims = (obs_dim, w_dim)
+        self._spawn()
+        self._sup = threading.Thread(target=self._supervise, name="arli-learner-supervisor", daemon=True)
+        self._sup.start()
+
+    def _spawn(self) -> None:
+        ctx = mp.get_context("spawn")
+        reader, writer = ctx.Pipe(duplex=False)
+        stop = ctx.Event()
+        cache = jax.config.jax_compilation_cache_dir
+        proc = ctx.Process(target=local_learner_main, name="arli-learner", daemon=True,
+                           args=(self.cfg, str(self.run_dir), *self._dims, writer, stop, os.getpid(), cache))
+        proc.start()
+        writer.close()  # the child holds the only write end: its death reads as end of file
+        with self._lock:
+            self.proc, self.conn, self.stop_event = proc, reader, stop
+
+    def _supervise(self) -> None:
+        while not self._stopping.wait(0.5):
+            proc = self.proc
+            if proc.is_alive() or not self._ready:  # a learner that fails to start is reported, not restarted
+                continue
+            if self.restarts >= self.max_restarts:
+                self.error = f"the learner process died {self.restarts + 1} times (last exit code {proc.exitcode})"
+                return
+            self.restarts += 1
+            print(f"[arli online] learner process exited with code {proc.exitcode}; restarting it from its checkpoint "
+                  f"({self.restarts}/{self.max_restarts})", flush=True)
+            self._spawn()
+
+    @property
+    def pid(self) -> int | None:
+        """Process id of the current learner."""
+        return self.proc.pid if self.proc is not None else None
+
+    def wait_ready(self, timeout_s: float) -> dict:
+        """Block until the learner's first message (it has opened, ingested and compiled)."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            msg = self.poll(wait_s=0.5)
+            if msg is not None:
+                self._ready = True
+                return msg
+            if not self.proc.is_alive():
+                raise RuntimeError(
+                    f"the learner process exited with code {self.proc.exitcode} before it was ready (its error is "
+                    "printed above); a script that calls run_online needs `if __name__ == '__main__':` around it "
+                    "(multiprocessing's spawn start method imports the script again)")
+        raise TimeoutError(f"the learner was not ready after {timeout_s:g} s; raise --startup-timeout-s or look at its "
+                           "output above")
+
+    def poll(self, wait_s: float = 0.0) -> dict | None:
+        """The newest message on the pipe, or None (never blocks past `wait_s`)."""
+        conn, latest = self.conn, None
+        try:
+            while conn.poll(wait_s if latest is None else 0):
+                latest = conn.recv()
+        except (EOFError, OSError):  # the learner died mid-message; the supervisor restarts it
+            pass
+        return latest
+
+    def put_episode(self, name: str, data: bytes) -> None:
+        """Nothing to send: the learner reads the shared run directory."""
+
+    def stop(self, timeout_s: float = 120.0) -> dict:
+        """Ask the learner to finish (add the last episodes, checkpoint) and wait; its progress."""
+        self._stopping.set()
+        if getattr(self, "_sup", None) is not None:
+            self._sup.join(timeout=5.0)
+        proc = self.proc
+        if proc is None:
+            return {}
+        self.stop_event.set()
+        deadline = time.monotonic() + timeout_s
+        while proc.is_alive() and time.monotonic() < deadline:
+            self.poll()  # keep the pipe drained so its sender never blocks the exit
+            proc.join(0.1)
+        if proc.is_alive():
+            print("[arli online] the learner did not stop in time; terminating it (its last checkpoint stands)", flush=True)
+            proc.terminate()
+            proc.join(5.0)
+        return checkpoint.read_meta(self.run_dir / "learner" / "checkpoint.msgpack").get("progress", {})
+
+
+class RayLearnerHandle:
+    """The learner as a Ray actor; publications are pulled without blocking, episodes are pushed."""
+
+    def __init__(self, cfg: L.LearnerConfig, run_dir: str | Path, address: str, num_gpus: float = 0.0,
+                 max_restarts: int = 3):
+        self.cfg, self.run_dir, self.address = cfg, Path(run_dir).resolve(), address
+        self.num_gpus, self.max_restarts = num_gpus, max_restarts
+        self.restarts, self.error = 0, None
+        self._pending = self._have = None
+        self._puts: list = []
+
+    def start(self, obs_dim: int, w_dim: int) -> None:
+        import ray
+
+        self._owns_ray = not ray.is_initialized()
+        ray.init(address=None if self.address == "local" else self.address, ignore_reinit_error=True)
+        remote = ray.remote(num_cpus=1, num_gpus=self.num_gpus, max_concurrency=4,
+                            max_restarts=self.max_restarts)(L.RayLearner)
+        self.actor = remote.remote(self.cfg, str(self.run_dir), obs_dim, w_dim)
+        self._run = self.actor.run.remote()
+
+    def wait_ready(self, timeout_s: float) -> dict:
+        import ray
+
+        try:
+            return ray.get(self.actor.latest.remote(None), timeout=timeout_s)
+        except ray.exceptions.GetTimeoutError as err:
+            raise TimeoutError(f"the Ray learner was not ready after {timeout_s:g} s; raise --startup-timeout-s") from err
+
+    def poll(self, wait_s: float = 0.0) -> dict | None:
+        import ray
+
+        done, _ = ray.wait([self._run], timeout=0)
+        if done:  # `run` ended before stop: the actor died (Ray restarts it from its checkpoint) or failed
+            try:
+                ray.get(self._run)
+            except Exception as err:  # noqa: BLE001 - reported and retried
+                if self.restarts >= self.max_restarts:
+                    self.error = f"the Ray learner failed: {err!r}"
+                    return None
+            self.restarts += 1
+            self._run, self._pending = self.actor.run.remote(), None
+        if self._pending is None:
+            self._pending = self.actor.latest.remote(self._have)
+        ready, _ = ray.wait([self._pending], timeout=wait_s)
+        if not ready:
+            return None
+        ref, self._pending = self._pending, None
+        try:
+            msg = ray.get(ref)
+        except Exception:  # noqa: BLE001 - the actor is restarting
+            return None
+        if msg is not None:
+            self._have = (msg["session"], msg["version"])
+        return msg
+
+    def put_episode(self, name: str, data: bytes) -> None:
+        """Send an episode file to the learner's run directory (it keeps it unless it has it)."""
+        self._puts = [r for r in self._puts if r is not None][-256:]
+        self._puts.append(self.actor.put_episode.remote(name, data))
+
+    def stop(self, timeout_s: float = 120.0) -> dict:
+        import ray
+
+        try:
+            ray.get(self._puts, timeout=timeout_s)
+            ray.get(self.actor.stop.remote(), timeout=timeout_s)
+            return ray.get(self._run, timeout=timeout_s)
+        finally:
+            if self._owns_ray:  # a local Ray this session started; a cluster it joined stays up
+                ray.shutdown()
+
+
+# ---- the actor -----------------------------------------------------------------------------------
+class EpisodeWriter:
+    """Writes episodes (and hands them to the learner) on a thread of its own, in order."""
+
+    def __init__(self, run_dir: Path, send: Callable[[str, bytes], None]):
+        self.run_dir, self.send = run_dir, send
+        self.q: queue.Queue = queue.Queue()
+        self.written: list[str] = []
+        self.error: BaseException | None = None
+        self._thread = threading.Thread(target=self._loop, name="arli-episode-writer", daemon=True)
+        self._thread.start()
+
+    def submit(self, ep: episodes.Episode) -> None:
+        self.q.put(ep)
+
+    def _loop(self) -> None:
+        while (ep := self.q.get()) is not None:
+            try:
+                data = episodes.to_bytes(ep)
+                name = episodes.episode_name(ep.index)
+                checkpoint.atomic_write_bytes(episodes.episode_dir(self.run_dir) / name, data)
+                self.written.append(name)
+                self.send(name, data)
+            except BaseException as err:  # reported by close()
+                self.error = err
+
+    def close(self) -> None:
+        """Write what was submitted; raise if a write failed."""
+        self.q.put(None)
+        self._thread.join()
+        if self.error is not None:
+            raise RuntimeError(f"recording an episode failed: {self.error!r}") from self.error
+
+
+HEAVY = ("s_rl", "w", "obs_b", "intermediate", "obs_rl")
+
+
+class OnlineRuntime(realtime.Runtime):
+    """The wall-clock runtime as an online actor: syncs pi_rl between decisions, records episodes."""
+
+    def __init__(self, robot, engine, config: realtime.RealtimeConfig, learner, template: sac.SACAgent,
+                 writer: EpisodeWriter, first_index: int, meta: dict, obs_dim: int, verbose: bool = True):
+        super().__init__(robot, engine, config)
+        self.learner, self.template, self.writer = learner, template, writer
+        self.next_index, self.meta, self.obs_dim, self.verbose = first_index, meta, obs_dim, verbose
+        self.syncs = 0
+        self.first_digest = self.last_digest = None
+        self.learner_status: dict[str, Any] = {}
+        self.records: list[dict] = []
+        self._have: tuple[str, int] | None = None
+        self._misses = 0
+
+    def apply(self, msg: dict | None) -> bool:
+        """Act with a publication's parameters if they are newer than those in use (True)."""
+        if msg is None:
+            return False
+        self.learner_status = {k: msg[k] for k in ("session", "version", "phase", "gradient_steps", "transitions",
+                                                   "episodes", "pid")}
+        if msg["params"] is None:
+            return False
+        key = (msg["session"], msg["version"])
+        if self._have is not None and key[0] == self._have[0] and key[1] <= self._have[1]:
+            return False
+        self.engine.set_policy(L.with_actor_leaves(self.template, msg["params"]), "policy")
+        self._have, self.param_version = key, int(msg["version"])
+        self.syncs += 1
+        self.last_digest = L.params_digest(msg["params"])
+        if self.first_digest is None:
+            self.first_digest = self.last_digest
+        return True
+
+    def between_decisions(self) -> None:
+        """Take the learner's newest parameters (chunk boundaries only: the worker calls this
+        before each decision)."""
+        self.apply(self.learner.poll())
+
+    def _close_episode(self, episode: int, last: Observation, finished: bool = True) -> None:
+        super()._close_episode(episode, last, finished)
+        ep = self.episodes[-1]
+        T, eng = self.T, self.engine
+        misses = eng.counts["deadline_misses"] - self._misses
+        self._misses = eng.counts["deadline_misses"]
+        versions = [d["param_version"] for d in ep["decisions"]]
+        meta = {**self.meta, "success": bool(last.success and finished), "done": bool(last.done and finished),
+                "truncated": bool(last.truncated and finished), "finished": bool(finished),
+                "label_source": getattr(self.robot, "label_source", "env") if finished else "none",
+                "steps": int(last.step), "duration_s": last.step / self.config.rate_hz, "ended_at": time.time(),
+                "env_reward": float(last.reward), "rate_hz": self.config.rate_hz,
+                "timing": dataclasses.asdict(T), "deadline_misses": int(misses),
+                "policy_decisions": int(sum(v > 0 for v in versions))}
+        record = episodes.from_decisions(self.next_index, ep["decisions"], ep["transitions"], meta, self.obs_dim,
+                                         eng.A, T.d, eng.spec.rl_state_dim(self.obs_dim, eng.A), eng.spec.w_dim(eng.A))
+        self.writer.submit(record)
+        self.records.append({k: record.meta[k] for k in ("index", "success", "finished", "duration_s", "steps")})
+        for d in ep["decisions"]:  # recorded: keep the counters, drop the arrays
+            for k in HEAVY:
+                d.pop(k, None)
+        ep["transitions"] = []
+        if self.verbose and finished:
+            s = self.learner_status
+            print(f"[arli online] episode {self.next_index}: {'success' if meta['success'] else 'failure'} "
+                  f"({meta['label_source']}), {meta['steps']} steps, {record.num_transitions} transitions, "
+                  f"pi_rl v{max(versions, default=0)}; learner {s.get('phase', '?')}, {s.get('gradient_steps', 0)} steps",
+                  flush=True)
+        self.next_index += 1
+
+
+def _session_seed(seed: int, first_index: int) -> int:
+    """Each session's robot and noise seed (a resumed run does not replay its episodes)."""
+    return int(seed) * 1_000_003 + int(first_index)
+
+
+def run_online(cfg: OnlineConfig, run_dir: str | Path, resume: bool = False,
+               success_fn: Callable[[Observation], bool | None] | None = None) -> dict:
+    """One actor session with its learner (module docstring); returns the summary (summary.json)."""
+    from arli.envs import registry
+    from arli.runtime.cli import load_backend
+    from arli.runtime.robot import SimulatedRobot
+
+    run_dir = Path(run_dir)
+    cfg_path, timing_path = run_dir / "config.json", run_dir / "timing.json"
+    if cfg_path.exists():
+        if not resume:
+            raise ConfigError(f"{run_dir} already holds an online run; pass --resume to continue it or choose another --run-dir")
+        check_resume(json.loads(cfg_path.read_text())["config"], cfg)
+    elif resume and run_dir.exists():
+        print(f"[arli online] no config.json in {run_dir}; starting a new run", flush=True)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    checkpoint.write_json(cfg_path, checkpoint.config_record(cfg))
+
+    env = registry.make_env(cfg.env, cfg.env_action_noise)
+    backend = load_backend(cfg.env, cfg.base_policy, cfg.backbone_latency_ms)
+    m = backend.metadata
+    if m.obs_shape != (env.obs_dim,) or m.action_dim != env.action_dim:
+        raise ConfigError(f"the policy takes obs {m.obs_shape} and gives {m.action_dim} actions; {cfg.env} has obs "
+                          f"({env.obs_dim},) and {env.action_dim}; pass the matching --base-policy or --env")
+    spec = online_spec(cfg, m.H)
+    d, d_rl = cfg.d, cfg.d_rl
+    if timing_path.exists():
+        rec = json.loads(timing_path.read_text())
+        if d is not None and (d, d_rl) != (rec["d"], rec["d_rl"]):
+            raise ConfigError(f"{run_dir} was recorded with d={rec['d']}, d_rl={rec['d_rl']} (pi_rl's state depends on "
+                              f"d); resume without --d/--d-rl or with those values")
+        d, d_rl = rec["d"], rec["d_rl"]
+    first_index = episodes.next_index(run_dir)
+    seed = _session_seed(cfg.seed, first_index)
+    rcfg = realtime.RealtimeConfig(rate_hz=cfg.rate_hz, duration_s=cfg.duration_s, d=d, d_rl=d_rl,
+                                   margin_ticks=cfg.margin_ticks, calibration_calls=cfg.calibration_calls, seed=seed)
+    max_steps = None if cfg.max_episode_s is None else max(1, int(round(cfg.max_episode_s * cfg.rate_hz)))
+    robot = LabeledRobot(SimulatedRobot(env, seed=seed), make_labeler(cfg.labeler, success_fn), max_steps)
+    handle = (RayLearnerHandle(cfg.learner, run_dir, cfg.ray_address, cfg.learner_num_gpus, cfg.learner_restarts)
+              if cfg.ray_address else LocalLearner(cfg.learner, run_dir, cfg.learner_restarts))
+    writer = EpisodeWriter(run_dir, handle.put_episode)
+    held: dict[str, Any] = {}
+    session = {"first_index": first_index, "seed": seed, "started_at": time.time()}
+    meta = {"method": cfg.method, "rl_state": spec.rl_state, "noise": dataclasses.asdict(cfg.noise),
+            "reward": cfg.reward, "gamma": cfg.gamma, "env": cfg.env, "session": first_index}
+
+    def make_runtime(robot_, engine, config):
+        T = engine.timing
+        if not timing_path.exists():
+            checkpoint.write_json(timing_path, {"H": T.H, "e": T.e, "d": T.d, "d_rl": T.d_rl, "mode": T.mode,
+                                                "rate_hz": cfg.rate_hz, "measured": cfg.d is None})
+        obs_dim, w_dim = engine.spec.rl_state_dim(env.obs_dim, engine.A), engine.spec.w_dim(engine.A)
+        handle.start(obs_dim, w_dim)
+        held["handle_started"] = True
+        hello = handle.wait_ready(cfg.startup_timeout_s)
+        template = sac.create(jax.random.PRNGKey(0), cfg.learner.sac, obs_dim, w_dim)
+        engine.set_policy(template, "policy")  # compile pi_rl before the first episode
+        engine.choose_w(jnp.zeros(obs_dim, jnp.float32), jax.random.PRNGKey(0))
+        engine.set_policy(None, "warmup")
+        engine.latency_ms.clear()
+        rt = OnlineRuntime(robot_, engine, config, handle, template, writer, first_index, meta, env.obs_dim, cfg.verbose)
+        rt.apply(hello)
+        session["learner_at_start"] = dict(rt.learner_status)
+        held["rt"] = rt
+        return rt
+
+    report: dict = {}
+    progress: dict = {}
+    try:
+        report, _ = realtime.run(robot, backend, spec, rcfg, act_mode="warmup", make_runtime=make_runtime)
+    finally:
+        try:
+            writer.close()
+        finally:
+            if held.get("handle_started"):
+                progress = handle.stop()
+    rt: OnlineRuntime = held["rt"]
+    actor = {"actor/param_syncs": rt.syncs, "actor/param_version": rt.param_version,
+             "actor/first_params_digest": rt.first_digest, "actor/last_params_digest": rt.last_digest,
+             "actor/episodes": len(rt.records), "actor/learner_restarts": handle.restarts,
+             "actor/learner_error": getattr(handle, "error", None)}
+    session.update(actor)
+    session.update(runtime={k: v for k, v in report.items() if k != "calibration"}, calibration=report.get("calibration"),
+                   ended_at=time.time(), learner_at_end=progress)
+    (run_dir / "actor").mkdir(exist_ok=True)
+    checkpoint.append_jsonl(run_dir / "actor" / "sessions.jsonl", json.loads(json.dumps(session, default=float)))
+    summary = summarise(run_dir, cfg, progress, actor, report)
+    checkpoint.write_json(run_dir / "summary.json", summary)
+    return summary
+
+
+def summarise(run_dir: Path, cfg: OnlineConfig, progress: dict, actor: dict, report: dict) -> dict:
+    """The run's summary over every recorded episode (summary.json)."""
+    metas = [episodes.read_meta(p) for p in episodes.list_episodes(run_dir)]
+    ended = [r for r in metas if r["finished"]]
+    sessions = checkpoint.read_jsonl(run_dir / "actor" / "sessions.jsonl")
+    return {
+        "run_dir": str(run_dir), "env": cfg.env, "method": cfg.method,
+        "timing": json.loads((run_dir / "timing.json").read_text()) if (run_dir / "timing.json").exists() else None,
+        "sessions": len(sessions),
+        "episode/count": len(ended), "episode/successes": sum(r["success"] for r in ended),
+        "episode/success": [int(r["success"]) for r in ended],
+        "episode/duration_s": [r["duration_s"] for r in ended],
+        "episode/successes_per_hour_last20": episodes.successes_per_hour(ended, 20),
+        "episode/transitions": int(sum(r.get("transitions", 0) for r in metas)),
+        "learner": {**{k: v for k, v in progress.items() if k != "episodes"}, "episodes": len(progress.get("episodes", []))},
+        "actor": actor,
+        "runtime": {k: report.get(k) for k in ("rate_hz", "steps", "d", "d_rl", "H", "e", "deadline_misses", "late_chunks",
+                                               "jitter_ms", "latency_ms")},
+    }
