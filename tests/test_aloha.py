@@ -1,0 +1,237 @@
+"""AlohaTransferCube: the env adapter against gym-aloha itself, render on demand, success and time-out,
+the scripted demonstrations (IK conversion) and the LeRobot-layout dataset round trip.
+
+Needs the `aloha` extra (`pip install -e '.[aloha]'`) and a headless GL (Mesa EGL); skipped without
+the extra."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+aloha = pytest.importorskip("arli.envs.aloha")  # first: it picks the headless GL before mujoco loads
+pytest.importorskip("gym_aloha")
+
+from arli.pretrain import aloha_script  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = aloha.AlohaEnv()
+    yield e
+    e.close()
+
+
+@pytest.fixture(scope="module")
+def plan(env):
+    """Joint targets of the scripted plan for cube seed 0 (400 steps)."""
+    ik = aloha_script.JointIK(env.model)
+    actions, errors = aloha_script.plan_to_joint_targets(ik, aloha.sample_box_pose(0))
+    return actions, errors
+
+
+def test_steps_like_gym_aloha(env, plan):
+    """Same seed, same joint targets: qpos bitwise equal and the same reward stage at every step as
+    gym-aloha's own task on dm_control's physics (its three per-step camera renders left out)."""
+    import gym_aloha
+    from dm_control import mujoco as dm_mujoco
+    from dm_control.rl import control
+    from gym_aloha.constants import DT
+    from gym_aloha.tasks import sim as ga_sim
+
+    class NoImages(ga_sim.TransferCubeTask):
+        def get_observation(self, physics):
+            return {"qpos": self.get_qpos(physics)}
+
+    physics = dm_mujoco.Physics.from_xml_path(str(aloha.assets_dir() / "bimanual_viperx_transfer_cube.xml"))
+    ref = control.Environment(physics, NoImages(), float("inf"), control_timestep=DT, flat_observation=False)
+    state, obs = env.reset_seed(0)
+    ga_sim.BOX_POSE[0] = gym_aloha.utils.sample_box_pose(0)
+    ref.reset()
+    assert np.array_equal(physics.data.qpos, obs.qpos)
+    actions, _ = plan
+    stages = []
+    for t in range(216):
+        state, obs, r, done, info = env.step(state, actions[t])
+        ts = ref.step(actions[t])
+        assert np.array_equal(physics.data.qpos, obs.qpos), t
+        assert r == ts.reward, (t, r, ts.reward)
+        assert np.allclose(obs.state, ref.task.get_qpos(physics), atol=1e-6), t
+        stages.append(int(r))
+        if done:
+            break
+    assert set(stages) >= {0, 2, 4}, sorted(set(stages))  # the comparison covered lift and transfer
+
+
+def test_render_on_demand_equals_full_render(env, plan):
+    """An image drawn later from an observation equals the one drawn live at that step."""
+    full = aloha.AlohaEnv(aloha.AlohaConfig(render_every_step=True))
+    actions, _ = plan
+    s_full, o_full = full.reset_seed(0)
+    s, o = env.reset_seed(0)
+    kept = {}
+    for t in range(180):
+        if t in (0, 60, 150, 179):
+            kept[t] = (o_full.image, o, s)
+        s_full, o_full, *_ = full.step(s_full, actions[t])
+        s, o, *_ = env.step(s, actions[t])
+        assert o.image is None
+    for t, (live, obs, state) in kept.items():  # drawn now, many steps later
+        assert live.shape == (64, 64, 3) and live.dtype == np.uint8
+        assert np.array_equal(env.render(obs), live), t
+        assert np.array_equal(env.render(state), live), t
+    assert not np.array_equal(kept[0][0], kept[150][0])  # the images do show the motion
+    full.close()
+
+
+def test_success_ends_the_episode_at_stage_4(env, plan):
+    actions, _ = plan
+    state, obs = env.reset_seed(0)
+    rewards = []
+    for t, a in enumerate(actions):
+        state, obs, r, done, info = env.step(state, a)
+        rewards.append(float(r))
+        if done:
+            break
+    assert info["success"] and not info["truncated"] and r == 4.0
+    assert max(rewards[:-1]) < 4.0 and state.t == len(rewards) < env.max_steps
+    assert state.stage == 4
+
+
+def test_time_out_is_truncated_not_success():
+    short = aloha.AlohaEnv(aloha.AlohaConfig(max_steps=3))
+    state, _ = short.reset_seed(1)
+    for t in range(3):
+        state, _, r, done, info = short.step(state, short.hold_action(state))
+        assert done == (t == 2) and info["truncated"] == (t == 2) and not info["success"]
+    with pytest.raises(ValueError, match="episode is over"):
+        short.step(state, short.hold_action(state))
+
+
+def test_step_is_a_function_of_its_state(env, plan):
+    """Stepping from an older snapshot (the live MjData is elsewhere) gives bitwise the same result."""
+    actions, _ = plan
+    s0, _ = env.reset_seed(3)
+    s = s0
+    states = [s0]
+    for t in range(40):
+        s, *_ = env.step(s, actions[t])
+        states.append(s)
+    again = states[10]
+    for t in range(10, 40):
+        again, *_ = env.step(again, actions[t])
+    assert np.array_equal(again.physics, states[40].physics)
+    other, _ = env.reset_seed(4)  # a different episode in between
+    replayed, obs, *_ = env.step(states[20], actions[20])
+    assert np.array_equal(replayed.physics, states[21].physics)
+    assert replayed.seed == 3 and other.seed == 4
+
+
+def test_hold_action_is_the_last_joint_target(env, plan):
+    state, _ = env.reset_seed(0)
+    np.testing.assert_allclose(env.hold_action(state), aloha.START_ACTION)
+    state, *_ = env.step(state, env.hold_action(state))
+    np.testing.assert_allclose(state.physics[1:17], aloha.START_ARM_POSE, atol=2e-3)  # holding keeps the pose
+    a = plan[0][5]
+    state, *_ = env.step(state, a)
+    assert np.array_equal(env.hold_action(state), a.astype(np.float32))
+
+
+def test_bad_actions_are_rejected(env):
+    state, _ = env.reset_seed(0)
+    with pytest.raises(ValueError, match="14 joint targets"):
+        env.step(state, np.zeros(16))
+    with pytest.raises(ValueError, match="non-finite"):
+        env.step(state, np.full(14, np.nan))
+
+
+def test_ik_recovers_a_reachable_pose(env):
+    ik = aloha_script.JointIK(env.model)
+    rng = np.random.default_rng(0)
+    for arm in (aloha_script.LEFT, aloha_script.RIGHT):
+        q = aloha.START_ARM_POSE.copy()
+        q[aloha_script.ARM_QPOS[arm]] += rng.normal(0, 0.3, 6)
+        xyz, quat = ik.pose(q, arm)
+        sol, err = ik.solve(aloha.START_ARM_POSE, arm, xyz, quat)
+        assert err < 1e-5
+        q2 = aloha.START_ARM_POSE.copy()
+        q2[aloha_script.ARM_QPOS[arm]] = sol
+        xyz2, quat2 = ik.pose(q2, arm)
+        np.testing.assert_allclose(xyz2, xyz, atol=1e-5)
+        assert abs(abs(np.dot(quat2, quat)) - 1) < 1e-8
+        t_xyz, t_quat = aloha_script.link_to_tcp(arm, xyz, quat)
+        back = aloha_script.tcp_to_link(arm, t_xyz, t_quat)
+        np.testing.assert_allclose(back[0], xyz, atol=1e-12)
+        np.testing.assert_allclose(back[1], quat, atol=1e-12)
+
+
+def test_tcp_is_between_the_fingers(env):
+    """The plan's frame (the weld offset of gym-aloha's end-effector XML) is ~13.5 cm ahead of each
+    gripper link, on the line of its fingers."""
+    ik = aloha_script.JointIK(env.model)
+    for arm in (aloha_script.LEFT, aloha_script.RIGHT):
+        link_xyz, link_quat = ik.pose(aloha.START_ARM_POSE, arm)
+        tcp_xyz, _ = aloha_script.link_to_tcp(arm, link_xyz, link_quat)
+        ahead = np.empty(3)
+        import mujoco
+
+        mujoco.mju_rotVecQuat(ahead, np.array([0.1347, 0, 0]), link_quat)
+        np.testing.assert_allclose(tcp_xyz - link_xyz, ahead, atol=3e-3)
+
+
+@pytest.mark.parametrize("seed", [0, 7])
+def test_scripted_plan_replays_to_success(env, seed):
+    """EE waypoints -> IK joint targets -> joint env: the cube reaches stage 4."""
+    ep = aloha_script.scripted_episode(env, seed)
+    assert ep.success and ep.reward[-1] == 4.0
+    assert ep.length < env.max_steps
+    assert ep.state.shape == (ep.length, 14) and ep.qpos.shape == (ep.length, 23)
+    np.testing.assert_allclose(ep.qpos[0, 16:23], aloha.sample_box_pose(seed))
+
+
+def test_plan_waypoints_are_validated():
+    with pytest.raises(ValueError, match="start at 0"):
+        aloha_script.interpolate([aloha_script.Waypoint(5, np.zeros(3), np.array([1.0, 0, 0, 0]), 0.0)], 10)
+    with pytest.raises(ValueError, match="horizon"):
+        aloha_script.ScriptConfig(horizon=100)
+
+
+def test_dataset_round_trip(env, plan, tmp_path):
+    pytest.importorskip("pyarrow")
+    from arli.pretrain import aloha_dataset as D
+
+    actions, _ = plan
+    records = []
+    for seed, n in ((0, 12), (5, 7)):
+        ep = aloha_script.replay(env, seed, actions[:n])
+        images = np.stack([env.render(aloha.AlohaObs(state=s, qpos=q)) for s, q in zip(ep.state, ep.qpos)])
+        records.append(D.EpisodeRecord(images=images, state=ep.state, env_state=ep.qpos[:, 16:23].astype(np.float32),
+                                       action=ep.action, reward=ep.reward, success=ep.success, seed=seed))
+    root = tmp_path / "demos"
+    info = D.write_dataset(root, records, data_files_size_in_mb=1)
+    data = D.load_dataset(root)
+    assert info["total_frames"] == 19 and info["total_episodes"] == 2 and info["fps"] == 50
+    np.testing.assert_array_equal(data["episode_index"], [0] * 12 + [1] * 7)
+    np.testing.assert_array_equal(data["frame_index"], list(range(12)) + list(range(7)))
+    np.testing.assert_array_equal(data["index"], np.arange(19))
+    for key, field in (("image", "images"), ("state", "state"), ("env_state", "env_state"), ("action", "action"),
+                       ("reward", "reward")):
+        np.testing.assert_array_equal(data[key], np.concatenate([getattr(r, field) for r in records]), err_msg=key)
+    assert data["done"].tolist() == [False] * 11 + [True] + [False] * 6 + [True]
+    assert not data["success"].any()  # 12 and 7 steps do not reach the transfer
+
+    meta = json.loads((root / "meta" / "info.json").read_text())
+    assert meta["codebase_version"] == "v3.0" and meta["features"]["observation.images.top"]["dtype"] == "image"
+    assert meta["data_path"] == "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+    eps = D.load_episodes(root)
+    assert [(e["dataset_from_index"], e["dataset_to_index"], e["seed"]) for e in eps] == [(0, 12, 0), (12, 19, 5)]
+    stats = json.loads((root / "meta" / "stats.json").read_text())
+    np.testing.assert_allclose(stats["action"]["mean"], data["action"].astype(np.float64).mean(0), rtol=1e-6)
+    assert np.shape(stats["observation.images.top"]["mean"]) == (3, 1, 1)
+    pd = pytest.importorskip("pandas")
+    tasks = pd.read_parquet(root / "meta" / "tasks.parquet")
+    assert tasks.loc[D.TASK, "task_index"] == 0  # LeRobot looks tasks up by string index
+    with pytest.raises(FileExistsError):
+        D.write_dataset(root, records)
