@@ -21,6 +21,7 @@ from arli.config import ConfigError
 from arli.runtime import episodes as E
 from arli.runtime import learner as L
 from arli.runtime import online
+from arli.runtime.handles import LocalLearner
 from arli.runtime.labels import CallbackLabeler, EnvLabeler, KeyLabeler, LabeledRobot
 from arli.runtime.robot import SimulatedRobot
 from conftest import TraceEnv
@@ -170,7 +171,7 @@ def test_learner_phases_warmup_offline_then_utd_per_online_transition():
     assert L.due(cfg, L.Progress(transitions=12, offline_steps=40)) == ("online", 0)  # begins now
     assert L.due(cfg, L.Progress(transitions=15, offline_steps=40, online_start=12, online_steps=4)) == ("online", 5)
     assert L.due(cfg, L.Progress(transitions=15, offline_steps=40, online_start=12, online_steps=20)) == ("online", 0)
-    assert [L.bucket(n) for n in (0, 1, 16, 17, 100)] == [16, 16, 16, 32, 128]
+    assert L.blocks(0) == [] and L.blocks(L.ADD_ROWS + 3) == [(0, L.ADD_ROWS), (L.ADD_ROWS, 3)]
     with pytest.raises(ConfigError, match="buffer-capacity"):
         L.LearnerConfig(warmup_transitions=100, buffer_capacity=50)
 
@@ -210,11 +211,11 @@ def test_a_learner_killed_with_sigkill_restarts_from_its_checkpoint_with_every_r
     """Its checkpoint holds episodes 0-2 (written when the online phase began); 3-5 were only in its
     memory when it was killed. The restarted learner must hold all six, each once, in order."""
     rng = np.random.default_rng(1)
-    eps = [synthetic_episode(i, 5 + i, rng) for i in range(6)]
+    eps = [synthetic_episode(i, 70 if i == 4 else 5 + i, rng) for i in range(6)]  # 70: more than one insert
     for ep in eps[:3]:
         E.write(tmp_path, ep)
     cfg = _small_learner()
-    handle = online.LocalLearner(cfg, tmp_path, max_restarts=1)
+    handle = LocalLearner(cfg, tmp_path, max_restarts=1)
     handle.start(R, W)
     try:
         hello = handle.wait_ready(120)
@@ -229,7 +230,7 @@ def test_a_learner_killed_with_sigkill_restarts_from_its_checkpoint_with_every_r
         os.kill(pid, signal.SIGKILL)
         again = _wait(handle, lambda m: m["pid"] != pid)  # the supervisor restarted it
         assert again["restored_episodes"] == 3, "the restart must come from the checkpoint, not from memory"
-        assert again["transitions"] == total and again["gradient_steps"] < busy["gradient_steps"] + 1000
+        assert again["transitions"] == total and again["gradient_steps"] >= first["gradient_steps"]
         assert handle.restarts == 1
     finally:
         progress = handle.stop()

@@ -10,7 +10,8 @@ decision arrays (row i: the decision of chunk i, in order)
     `s_b`            [n, O]     s_{t-d}: the observation the backbone encoded
     `a_inter`        [n, d, A]  a_{t-d:t}: the intermediate actions committed while it ran
     `s_rl_obs`       [n, O]     s_{t-d_rl}: the freshest observation when pi_rl was called
-    `s_rl`           [n, R]     the RL state pi_rl saw (the method's variant of the three above)
+    `s_rl`           [n, R]     the RL state pi_rl saw (the method's variant of the three above,
+                                restricted to `rl_features` of the observations if set)
     `w`              [n, W]     the noise that was denoised (warm-up noise or pi_rl's sample)
     `j`              [n]        chunk index in the episode
     `backbone_step`, `rl_step`, `ready_step`, `due_step`  [n]  episode steps: backbone observation,
@@ -28,7 +29,7 @@ transition arrays (row i: decision i to decision i + 1, the last one to the epis
 `truncated`, `finished` (False: the run stopped mid-episode), `label_source` (env | callback | key |
 timeout), `steps`, `duration_s` (steps at the control rate), `ended_at` (Unix time), `env_reward`,
 `rate_hz`, `timing` (H, e, d, d_rl, mode, first_chunk), `method`, `rl_state`, `noise`, `reward`,
-`gamma`, `env`, `session` (index of the session's first episode), `deadline_misses` (the episode's
+`gamma`, `env`, `rl_features` (observation indices in s_rl; null: all), `session` (index of the session's first episode), `deadline_misses` (the episode's
 late chunks), `policy_decisions` (decisions pi_rl made, the rest used warm-up noise), `transitions` (m).
 
 Read with `numpy.load(path)` (no pickles) or `read`; `write` and `read` round-trip exactly.

@@ -21,16 +21,15 @@ A publication is a message dict: `session` (changes when a learner starts), `ver
 publications, kept across restarts), `params` (pi_rl's actor leaves as numpy, None before the online
 phase), `phase`, `gradient_steps`, `transitions`, `episodes`. Actors take the newest one.
 
-Processes: `learner_process` is the entry point of a local learner (multiprocessing, spawn context;
-it sends messages on a queue of size 1 and stops on an event); `RayLearner` is the same shell as a
-Ray actor (`arli.runtime.online` makes it remote only when a Ray address is given).
+`Learner` is the process-independent shell; `arli.runtime.handles` runs it in a local process
+(`local_learner_main`) or as a Ray actor (`RayLearner` here, made remote only when a Ray address is
+given).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import os
-import queue
 import threading
 import time
 import uuid
@@ -61,8 +60,9 @@ class LearnerConfig:
     """Transitions recorded with warm-up noise before any gradient step (real world: 1,200)."""
     offline_steps: int = 24_000
     """Gradient steps on the warm-up data before pi_rl is published (real world: 24,000)."""
-    buffer_capacity: int = 200_000
-    """Replay capacity in latent transitions (older ones are overwritten beyond it)."""
+    buffer_capacity: int = 100_000
+    """Replay capacity in latent transitions (older ones are overwritten beyond it); it takes
+    capacity x (2 dim(s_rl) + dim(w) + 3) x 4 bytes of memory, and the checkpoint its filled rows."""
     block_steps: int = 20
     """Gradient steps per compiled call; parameters are published after each block."""
     checkpoint_every_s: float = 60.0
@@ -121,9 +121,17 @@ def due(cfg: LearnerConfig, p: Progress) -> tuple[str, int]:
     return "online", max(0, cfg.sac.utd * (p.transitions - p.online_start) - p.online_steps)
 
 
-def bucket(n: int) -> int:
-    """Padded batch length for adding n transitions (a power of two >= 16: few compiled programs)."""
-    return max(16, 1 << max(0, (n - 1).bit_length()))
+ADD_ROWS = 64
+"""Transitions per buffer insert: an episode is added in blocks of this many rows (the last one
+padded and masked), so one compiled program serves every episode length."""
+
+_add_in_place = jax.jit(replay.add, donate_argnums=0)
+"""`replay.add` that updates the buffer in place (its input is donated) instead of copying it."""
+
+
+def blocks(n: int) -> list[tuple[int, int]]:
+    """(start, rows) of the `ADD_ROWS`-row inserts that add n transitions."""
+    return [(i, min(ADD_ROWS, n - i)) for i in range(0, n, ADD_ROWS)]
 
 
 def example_transition(obs_dim: int, w_dim: int) -> dict:
@@ -209,10 +217,11 @@ class Learner:
 
     # ---- data ----------------------------------------------------------------------------------
     def _add(self, trans: dict[str, np.ndarray]) -> None:
-        n = int(trans["rewards"].shape[0])
-        size = bucket(n)
-        padded = {k: np.concatenate([v, np.zeros((size - n,) + v.shape[1:], v.dtype)]) for k, v in trans.items()}
-        self.buffer = replay.add(self.buffer, padded, np.arange(size) < n)
+        for start, k in blocks(int(trans["rewards"].shape[0])):
+            part = {key: np.zeros((ADD_ROWS,) + v.shape[1:], np.float32) for key, v in trans.items()}
+            for key, v in trans.items():
+                part[key][:k] = v[start:start + k]
+            self.buffer = _add_in_place(self.buffer, part, np.arange(ADD_ROWS) < k)
 
     def ingest(self) -> int:
         """Add every recorded episode not yet in the buffer, by index; returns the transitions added."""
@@ -239,9 +248,9 @@ class Learner:
     def warm(self) -> None:
         """Compile the update block (and a buffer insert) before the actor starts; nothing changes."""
         jax.block_until_ready(sac.update_from_buffer(self.agent, self.buffer, self.rng, self.cfg.block_steps))
-        z = {k: np.zeros((bucket(1),) + np.shape(v), np.float32)
+        z = {k: np.zeros((ADD_ROWS,) + np.shape(v), np.float32)
              for k, v in example_transition(self.obs_dim, self.w_dim).items()}
-        jax.block_until_ready(replay.add(self.buffer, z, np.zeros(bucket(1), bool)))
+        self.buffer = jax.block_until_ready(_add_in_place(self.buffer, z, np.zeros(ADD_ROWS, bool)))  # adds nothing
 
     def train_block(self, phase: str) -> dict[str, float]:
         """One compiled block of `block_steps` gradient steps, counted in `phase`."""
@@ -319,25 +328,6 @@ class Learner:
         return dataclasses.asdict(self.progress)
 
 
-class QueuePublisher:
-    """Publishes to a multiprocessing queue of size 1: a message the actor has not taken yet is
-    replaced by a newer one on the next try (every message carries the newest parameters)."""
-
-    def __init__(self, q):
-        self.q, self.pending = q, None
-
-    def __call__(self, msg: dict | None) -> None:
-        if msg is not None:
-            self.pending = msg
-        if self.pending is None:
-            return
-        try:
-            self.q.put_nowait(self.pending)
-            self.pending = None
-        except queue.Full:
-            pass
-
-
 def exit_with_parent(parent: int) -> None:
     """Exit this process when the process that started it is gone (no orphaned learner)."""
     def watch():
@@ -347,22 +337,6 @@ def exit_with_parent(parent: int) -> None:
                 os._exit(1)
 
     threading.Thread(target=watch, name="arli-parent-watch", daemon=True).start()
-
-
-def learner_process(cfg: LearnerConfig, run_dir: str, obs_dim: int, w_dim: int, out_q, stop_event,
-                    parent_pid: int, jax_cache_dir: str | None = None) -> None:
-    """Entry point of a local learner process: open, warm, say hello, run until `stop_event`."""
-    exit_with_parent(parent_pid)
-    if jax_cache_dir:
-        jax.config.update("jax_compilation_cache_dir", jax_cache_dir)
-    learner = Learner(cfg, run_dir, obs_dim, w_dim)
-    learner.open()
-    learner.ingest()
-    learner.warm()
-    publish = QueuePublisher(out_q)
-    publish(learner.message())  # hello: the actor starts once it has this
-    learner.run(stop_event.is_set, publish)
-    out_q.cancel_join_thread()  # exit even if the actor no longer reads (its checkpoint is written)
 
 
 class RayLearner:

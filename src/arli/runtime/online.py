@@ -7,11 +7,11 @@ learner's newest publication (`OnlineRuntime.between_decisions`), so each chunk 
 set of parameters, recorded as the decision's `param_version`. Every episode is written atomically
 to `<run_dir>/episodes/` (`arli.runtime.episodes`) by a writer thread, off the control loop.
 
-The learner (`arli.runtime.learner`) runs in its own process: by default a local one (multiprocessing,
-spawn context; publications come back on a pipe, the run directory is shared), restarted from its
-checkpoint if it dies; with `ray_address` a Ray actor (it may run on another machine: the actor also
-sends it each episode file). The learner starts once the delays are known (measured or given), and
-the robot's first episode starts once the learner is ready.
+The learner (`arli.runtime.learner`) runs in its own process (`arli.runtime.handles`): by default a
+local one (multiprocessing, spawn context; publications come back on a pipe, the run directory is
+shared), restarted from its checkpoint if it dies; with `ray_address` a Ray actor (it may run on
+another machine: the actor also sends it each episode file). The learner starts once the delays
+are known (measured or given), and the robot's first episode starts once the learner is ready.
 
 Run directory (`runs/online/<name>` by default; `arli online --resume` continues it):
     config.json         the resolved `OnlineConfig`, package version, git commit
@@ -26,8 +26,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import multiprocessing as mp
-import os
 import queue
 import threading
 import time
@@ -36,7 +34,6 @@ from typing import Any, Callable, Literal
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from arli import checkpoint
 from arli.agents import dsrl, sac
@@ -45,6 +42,7 @@ from arli.config import ConfigError, Timing
 from arli.methods import get_method
 from arli.rollout import simulate as sim
 from arli.runtime import episodes, learner as L, realtime
+from arli.runtime.handles import LocalLearner, RayLearnerHandle
 from arli.runtime.labels import LabeledRobot, make_labeler
 from arli.runtime.robot import Observation
 
@@ -63,6 +61,9 @@ class OnlineConfig:
     """Added to every encode: emulates a VLA backbone (80 ms at 50 Hz is d = 4)."""
     method: Literal["sync", "dsrl", "dsrl_rtc", "arli_actions", "arli_state", "arli", "arli_rtc"] = "arli"
     """How pi_rl acts (arli.methods): sync DSRL, async DSRL (+RTC), ARLI and its ablations."""
+    rl_obs: Literal["all", "varying"] = "all"
+    """Observation features pi_rl and the critic see: all, or only those that vary over the base
+    policy's demonstrations (recorded in its file; the CPU pruning of DESIGN.md section 10)."""
     e: int = 4
     """Execute horizon (actions used per chunk); H comes from the base policy."""
     d: int | None = None
@@ -128,8 +129,8 @@ PRESETS: dict[str, OnlineConfig] = {
     # base policy with H = 50 (pass --base-policy); the delays are measured unless given.
     "paper_real": OnlineConfig(e=20, learner=L.LearnerConfig()),
     # The same learner recipe on the simulated Kinetix swimmer (shipped policy, H 8, e 4) with the
-    # env's action noise 0.1 and an emulated 60 ms backbone; the benchmark's setting.
-    "kinetix_real": OnlineConfig(env="kinetix/l/mjc_swimmer", env_action_noise=0.1, backbone_latency_ms=60.0, e=4,
+    # env's action noise 0.1 and an emulated 40 ms backbone (d = 4 measured at 50 Hz); the benchmark's setting.
+    "kinetix_real": OnlineConfig(env="kinetix/l/mjc_swimmer", env_action_noise=0.1, backbone_latency_ms=40.0, e=4,
                                  rtc=sim.RTCConfig("exp", 5.0)),
     # Seconds on the toy task: tiny nets, 16 warm-up transitions, 20 offline steps.
     "debug_toy": OnlineConfig(env="toy", e=4, d=4, d_rl=1, duration_s=6.0, rtc=sim.RTCConfig("exp", 5.0),
@@ -141,7 +142,7 @@ PRESETS: dict[str, OnlineConfig] = {
 
 PRESET_DOCS = {
     "paper_real": "the paper's real-world table (H 50 / e 20, 1,200 warm-up transitions clipped to 0.5, 24k offline steps)",
-    "kinetix_real": "the real-world learner recipe on the simulated Kinetix swimmer with a 60 ms emulated backbone",
+    "kinetix_real": "the real-world learner recipe on the simulated Kinetix swimmer with a 40 ms emulated backbone (d = 4 at 50 Hz)",
     "debug_toy": "seconds on the toy task (tiny nets, 16 warm-up transitions, 20 offline steps)",
 }
 """One line per preset (the CLI's subcommand help)."""
@@ -154,7 +155,7 @@ def get_preset(name: str) -> OnlineConfig:
     return PRESETS[name]
 
 
-def online_spec(cfg: OnlineConfig, H: int) -> sim.RolloutSpec:
+def online_spec(cfg: OnlineConfig, H: int, rl_features: tuple[int, ...] | None = None) -> sim.RolloutSpec:
     """The method's rollout spec with placeholder delays (the wall clock measures or sets them)."""
     m = get_method(cfg.method)
     if m.mode == "async" and cfg.e >= H:
@@ -163,7 +164,22 @@ def online_spec(cfg: OnlineConfig, H: int) -> sim.RolloutSpec:
     d0 = 0 if m.mode == "sync" else min(cfg.e, H - cfg.e)
     timing = Timing(H=H, e=cfg.e, d=d0, d_rl=0, mode=m.mode)
     return sim.RolloutSpec(timing=timing, rl_state=m.rl_state, rtc=cfg.rtc if m.rtc else None, noise=cfg.noise,
-                           reward=cfg.reward, gamma=cfg.gamma, b_w=cfg.learner.sac.b_w)
+                           reward=cfg.reward, gamma=cfg.gamma, b_w=cfg.learner.sac.b_w, rl_features=rl_features)
+
+
+def rl_features(cfg: OnlineConfig) -> tuple[int, ...] | None:
+    """The observation indices pi_rl sees: None (all) or the base policy's varying features."""
+    if cfg.rl_obs == "all":
+        return None
+    from arli.envs import registry
+    from arli.policies import flow
+
+    _, meta = flow.load_policy(registry.base_policy_path(cfg.env, cfg.base_policy))
+    features = (meta or {}).get("obs_varying_features")
+    if not features:
+        raise ConfigError(f"rl_obs='varying' needs the base policy's 'obs_varying_features' metadata, which "
+                          f"{cfg.base_policy or cfg.env!r} lacks; rebuild it with `arli pretrain` or pass --rl-obs all")
+    return tuple(int(i) for i in features)
 
 
 def _flat(d: dict, prefix: str = "") -> dict:
@@ -184,221 +200,6 @@ def check_resume(saved: dict, cfg: OnlineConfig) -> None:
     if diff:
         raise ConfigError(f"this run directory was recorded with other settings ({', '.join(diff)} differ); resume with "
                           "the same preset and overrides, or start a new --run-dir")
-
-
-# ---- learner handles (the actor's side) ------------------------------------------------------------
-class PipePublisher:
-    """The learner's side of the local pipe: a sender thread sends the newest message whenever the
-    pipe is free (a message not sent yet is replaced by a newer one)."""
-
-    def __init__(self, conn):
-        self.conn, self._msg = conn, None
-        self._cv = threading.Condition()
-        threading.Thread(target=self._send, name="arli-publish", daemon=True).start()
-
-    def __call__(self, msg: dict | None) -> None:
-        if msg is not None:
-            with self._cv:
-                self._msg = msg
-                self._cv.notify()
-
-    def _send(self) -> None:
-        while True:
-            with self._cv:
-                while self._msg is None:
-                    self._cv.wait()
-                msg, self._msg = self._msg, None
-            try:
-                self.conn.send(msg)
-            except OSError:  # the actor is gone
-                return
-
-
-def local_learner_main(cfg: L.LearnerConfig, run_dir: str, obs_dim: int, w_dim: int, conn, stop_event,
-                       parent_pid: int, jax_cache_dir: str | None) -> None:
-    """Entry point of the local learner process: open its checkpoint, add new episodes, compile,
-    send hello, train until `stop_event` (then add what was recorded and checkpoint)."""
-    L.exit_with_parent(parent_pid)
-    if jax_cache_dir:
-        jax.config.update("jax_compilation_cache_dir", jax_cache_dir)
-    lr = L.Learner(cfg, run_dir, obs_dim, w_dim)
-    lr.open()
-    lr.ingest()
-    lr.warm()
-    publish = PipePublisher(conn)
-    publish(lr.message())
-    lr.run(stop_event.is_set, publish)
-
-
-class LocalLearner:
-    """A learner in a local process (spawn context), restarted from its checkpoint when it dies."""
-
-    def __init__(self, cfg: L.LearnerConfig, run_dir: str | Path, max_restarts: int = 3):
-        self.cfg, self.run_dir, self.max_restarts = cfg, Path(run_dir), max_restarts
-        self.restarts = 0
-        self.error: str | None = None
-        self._ready = False
-        self._lock = threading.Lock()
-        self._stopping = threading.Event()
-        self.proc = self.conn = self.stop_event = None
-
-    def start(self, obs_dim: int, w_dim: int) -> None:
-        """Spawn the learner and a supervisor thread that restarts it."""
-        self._dims = (obs_dim, w_dim)
-        self._spawn()
-        self._sup = threading.Thread(target=self._supervise, name="arli-learner-supervisor", daemon=True)
-        self._sup.start()
-
-    def _spawn(self) -> None:
-        ctx = mp.get_context("spawn")
-        reader, writer = ctx.Pipe(duplex=False)
-        stop = ctx.Event()
-        cache = jax.config.jax_compilation_cache_dir
-        proc = ctx.Process(target=local_learner_main, name="arli-learner", daemon=True,
-                           args=(self.cfg, str(self.run_dir), *self._dims, writer, stop, os.getpid(), cache))
-        proc.start()
-        writer.close()  # the child holds the only write end: its death reads as end of file
-        with self._lock:
-            self.proc, self.conn, self.stop_event = proc, reader, stop
-
-    def _supervise(self) -> None:
-        while not self._stopping.wait(0.5):
-            proc = self.proc
-            if proc.is_alive() or not self._ready:  # a learner that fails to start is reported, not restarted
-                continue
-            if self.restarts >= self.max_restarts:
-                self.error = f"the learner process died {self.restarts + 1} times (last exit code {proc.exitcode})"
-                return
-            self.restarts += 1
-            print(f"[arli online] learner process exited with code {proc.exitcode}; restarting it from its checkpoint "
-                  f"({self.restarts}/{self.max_restarts})", flush=True)
-            self._spawn()
-
-    @property
-    def pid(self) -> int | None:
-        """Process id of the current learner."""
-        return self.proc.pid if self.proc is not None else None
-
-    def wait_ready(self, timeout_s: float) -> dict:
-        """Block until the learner's first message (it has opened, ingested and compiled)."""
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            msg = self.poll(wait_s=0.5)
-            if msg is not None:
-                self._ready = True
-                return msg
-            if not self.proc.is_alive():
-                raise RuntimeError(
-                    f"the learner process exited with code {self.proc.exitcode} before it was ready (its error is "
-                    "printed above); a script that calls run_online needs `if __name__ == '__main__':` around it "
-                    "(multiprocessing's spawn start method imports the script again)")
-        raise TimeoutError(f"the learner was not ready after {timeout_s:g} s; raise --startup-timeout-s or look at its "
-                           "output above")
-
-    def poll(self, wait_s: float = 0.0) -> dict | None:
-        """The newest message on the pipe, or None (never blocks past `wait_s`)."""
-        conn, latest = self.conn, None
-        try:
-            while conn.poll(wait_s if latest is None else 0):
-                latest = conn.recv()
-        except (EOFError, OSError):  # the learner died mid-message; the supervisor restarts it
-            pass
-        return latest
-
-    def put_episode(self, name: str, data: bytes) -> None:
-        """Nothing to send: the learner reads the shared run directory."""
-
-    def stop(self, timeout_s: float = 120.0) -> dict:
-        """Ask the learner to finish (add the last episodes, checkpoint) and wait; its progress."""
-        self._stopping.set()
-        if getattr(self, "_sup", None) is not None:
-            self._sup.join(timeout=5.0)
-        proc = self.proc
-        if proc is None:
-            return {}
-        self.stop_event.set()
-        deadline = time.monotonic() + timeout_s
-        while proc.is_alive() and time.monotonic() < deadline:
-            self.poll()  # keep the pipe drained so its sender never blocks the exit
-            proc.join(0.1)
-        if proc.is_alive():
-            print("[arli online] the learner did not stop in time; terminating it (its last checkpoint stands)", flush=True)
-            proc.terminate()
-            proc.join(5.0)
-        return checkpoint.read_meta(self.run_dir / "learner" / "checkpoint.msgpack").get("progress", {})
-
-
-class RayLearnerHandle:
-    """The learner as a Ray actor; publications are pulled without blocking, episodes are pushed."""
-
-    def __init__(self, cfg: L.LearnerConfig, run_dir: str | Path, address: str, num_gpus: float = 0.0,
-                 max_restarts: int = 3):
-        self.cfg, self.run_dir, self.address = cfg, Path(run_dir).resolve(), address
-        self.num_gpus, self.max_restarts = num_gpus, max_restarts
-        self.restarts, self.error = 0, None
-        self._pending = self._have = None
-        self._puts: list = []
-
-    def start(self, obs_dim: int, w_dim: int) -> None:
-        import ray
-
-        self._owns_ray = not ray.is_initialized()
-        ray.init(address=None if self.address == "local" else self.address, ignore_reinit_error=True)
-        remote = ray.remote(num_cpus=1, num_gpus=self.num_gpus, max_concurrency=4,
-                            max_restarts=self.max_restarts)(L.RayLearner)
-        self.actor = remote.remote(self.cfg, str(self.run_dir), obs_dim, w_dim)
-        self._run = self.actor.run.remote()
-
-    def wait_ready(self, timeout_s: float) -> dict:
-        import ray
-
-        try:
-            return ray.get(self.actor.latest.remote(None), timeout=timeout_s)
-        except ray.exceptions.GetTimeoutError as err:
-            raise TimeoutError(f"the Ray learner was not ready after {timeout_s:g} s; raise --startup-timeout-s") from err
-
-    def poll(self, wait_s: float = 0.0) -> dict | None:
-        import ray
-
-        done, _ = ray.wait([self._run], timeout=0)
-        if done:  # `run` ended before stop: the actor died (Ray restarts it from its checkpoint) or failed
-            try:
-                ray.get(self._run)
-            except Exception as err:  # noqa: BLE001 - reported and retried
-                if self.restarts >= self.max_restarts:
-                    self.error = f"the Ray learner failed: {err!r}"
-                    return None
-            self.restarts += 1
-            self._run, self._pending = self.actor.run.remote(), None
-        if self._pending is None:
-            self._pending = self.actor.latest.remote(self._have)
-        ready, _ = ray.wait([self._pending], timeout=wait_s)
-        if not ready:
-            return None
-        ref, self._pending = self._pending, None
-        try:
-            msg = ray.get(ref)
-        except Exception:  # noqa: BLE001 - the actor is restarting
-            return None
-        if msg is not None:
-            self._have = (msg["session"], msg["version"])
-        return msg
-
-    def put_episode(self, name: str, data: bytes) -> None:
-        """Send an episode file to the learner's run directory (it keeps it unless it has it)."""
-        self._puts = [r for r in self._puts if r is not None][-256:]
-        self._puts.append(self.actor.put_episode.remote(name, data))
-
-    def stop(self, timeout_s: float = 120.0) -> dict:
-        import ray
-
-        try:
-            ray.get(self._puts, timeout=timeout_s)
-            ray.get(self.actor.stop.remote(), timeout=timeout_s)
-            return ray.get(self._run, timeout=timeout_s)
-        finally:
-            if self._owns_ray:  # a local Ray this session started; a cluster it joined stays up
-                ray.shutdown()
 
 
 # ---- the actor -----------------------------------------------------------------------------------
@@ -537,7 +338,7 @@ def run_online(cfg: OnlineConfig, run_dir: str | Path, resume: bool = False,
     if m.obs_shape != (env.obs_dim,) or m.action_dim != env.action_dim:
         raise ConfigError(f"the policy takes obs {m.obs_shape} and gives {m.action_dim} actions; {cfg.env} has obs "
                           f"({env.obs_dim},) and {env.action_dim}; pass the matching --base-policy or --env")
-    spec = online_spec(cfg, m.H)
+    spec = online_spec(cfg, m.H, rl_features(cfg))
     d, d_rl = cfg.d, cfg.d_rl
     if timing_path.exists():
         rec = json.loads(timing_path.read_text())
@@ -556,7 +357,8 @@ def run_online(cfg: OnlineConfig, run_dir: str | Path, resume: bool = False,
     writer = EpisodeWriter(run_dir, handle.put_episode)
     held: dict[str, Any] = {}
     session = {"first_index": first_index, "seed": seed, "started_at": time.time()}
-    meta = {"method": cfg.method, "rl_state": spec.rl_state, "noise": dataclasses.asdict(cfg.noise),
+    meta = {"method": cfg.method, "rl_state": spec.rl_state, "rl_features": spec.rl_features,
+            "noise": dataclasses.asdict(cfg.noise),
             "reward": cfg.reward, "gamma": cfg.gamma, "env": cfg.env, "session": first_index}
 
     def make_runtime(robot_, engine, config):

@@ -1,0 +1,148 @@
+"""The paper's real-world comparison on the simulated robot, in wall-clock time: online RL with
+`arli online` on a Kinetix level behind an emulated VLA backbone, ARLI against synchronous DSRL and
+asynchronous DSRL with RTC; success per episode and successes per hour.
+
+    python benchmarks/runtime_online.py [--env kinetix/l/mjc_swimmer] [--methods arli_rtc sync dsrl_rtc]
+        [--duration-s 3600] [--backbone-latency-ms 40] [--d D --d-rl D_RL] [--runs-dir runs/online_bench]
+        [--out-dir results/runtime/online] [--resume] [--rl-obs varying] [learner overrides:
+        --warmup-transitions N --offline-steps N --utd N --num-critics N --buffer-capacity N]
+
+Each method is one `arli online` run (preset `kinetix_real`: the paper's real-world learner table on
+the shipped swimmer policy, H 8 / e 4, the env's action noise 0.1) of `--duration-s` seconds of
+robot time after calibration, in `<runs-dir>/<method>`; `--resume` adds another `--duration-s` to
+each. d and d_rl are measured once, by the first method's run, and every later method runs at them,
+so all methods see the same latency. ARLI runs with RTC guidance by default (as DSRL + RTC does; on
+the shipped swimmer policy asynchronous execution without RTC starts near 0 success); pass
+`--methods arli sync dsrl_rtc` for ARLI without it.
+
+Successes per hour: over the last 20 ended episodes, 3600 * successes / (sum of the successes'
+durations + failures * 2 * mean success duration) (`arli.runtime.episodes.successes_per_hour`).
+Writes `<out-dir>/summary.json` (per method: success per episode, durations, successes per hour of
+the last 20 and its curve over robot time, the learner's progress, d and d_rl) and
+`<out-dir>/summary.png`. Timings depend on the machine and its load; nothing is asserted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from arli.experiments.compare import machine
+from arli.runtime import episodes, online
+
+
+def method_config(a: argparse.Namespace, method: str, timing: dict | None) -> online.OnlineConfig:
+    """The preset with this benchmark's overrides for one method (the shared delays once known)."""
+    base = online.get_preset(a.preset)
+    lc = base.learner
+    sac = dataclasses.replace(lc.sac, **{k: v for k, v in (("utd", a.utd), ("num_critics", a.num_critics)) if v is not None})
+    learner = dataclasses.replace(lc, sac=sac, **{k: v for k, v in (("warmup_transitions", a.warmup_transitions),
+                                                                   ("offline_steps", a.offline_steps),
+                                                                   ("buffer_capacity", a.buffer_capacity)) if v is not None})
+    d = {"d": timing["d"], "d_rl": timing["d_rl"]} if timing else ({"d": a.d, "d_rl": a.d_rl} if a.d is not None else {})
+    return dataclasses.replace(base, env=a.env, env_action_noise=a.env_action_noise, method=method, rl_obs=a.rl_obs,
+                               backbone_latency_ms=a.backbone_latency_ms, duration_s=a.duration_s,
+                               learner=learner, verbose=not a.quiet, seed=a.seed, **d)
+
+
+def curves(run_dir: Path) -> dict:
+    """Success per ended episode, its durations, and successes per hour (last 20) after each one
+    against the robot time spent so far."""
+    metas = [m for m in map(episodes.read_meta, episodes.list_episodes(run_dir)) if m["finished"]]
+    t = np.cumsum([m["duration_s"] for m in metas]).tolist()
+    return {
+        "success": [int(m["success"]) for m in metas],
+        "duration_s": [m["duration_s"] for m in metas],
+        "policy_decisions": [m.get("policy_decisions", 0) for m in metas],
+        "robot_time_s": t,
+        "successes_per_hour_curve": [[t[k], episodes.successes_per_hour(metas[: k + 1], 20)] for k in range(len(metas))],
+        "successes_per_hour_last20": episodes.successes_per_hour(metas, 20),
+    }
+
+
+def plot(summary: dict, path: Path) -> None:
+    """Successes per hour (last 20 episodes) over robot time, and the success of each episode."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(11, 4))
+    for m, r in summary["methods"].items():
+        c = np.asarray(r["successes_per_hour_curve"], float).reshape(-1, 2)
+        ax0.plot(c[:, 0] / 60.0, c[:, 1], label=f"{m} ({r['successes_per_hour_last20']:.0f}/h)")
+        s = np.asarray(r["success"], float)
+        if s.size:
+            c = np.concatenate([[0.0], np.cumsum(s)])
+            k = np.arange(1, s.size + 1)
+            start = np.maximum(k - 20, 0)
+            ax1.plot(k, (c[k] - c[start]) / (k - start), label=m)  # mean of the last (up to) 20 episodes
+    ax0.set(xlabel="robot time (min)", ylabel="successes per hour (last 20 episodes)", title=summary["env"])
+    ax1.set(xlabel="episode", ylabel="success (mean of the last 20 episodes)", ylim=(-0.05, 1.05))
+    for ax in (ax0, ax1):
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--env", default="kinetix/l/mjc_swimmer")
+    p.add_argument("--env-action-noise", type=float, default=0.1)
+    p.add_argument("--methods", nargs="+", default=["arli_rtc", "sync", "dsrl_rtc"])
+    p.add_argument("--preset", default="kinetix_real")
+    p.add_argument("--duration-s", type=float, default=3600.0)
+    p.add_argument("--backbone-latency-ms", type=float, default=40.0)
+    p.add_argument("--d", type=int, default=None, help="inference delay in ticks for every method (default: measured once)")
+    p.add_argument("--d-rl", type=int, default=None)
+    p.add_argument("--warmup-transitions", type=int, default=None)
+    p.add_argument("--offline-steps", type=int, default=None)
+    p.add_argument("--utd", type=int, default=None)
+    p.add_argument("--num-critics", type=int, default=None)
+    p.add_argument("--rl-obs", choices=["all", "varying"], default="all",
+                   help="varying: pi_rl sees only the features that vary over the demonstrations (CPU pruning)")
+    p.add_argument("--buffer-capacity", type=int, default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--runs-dir", default="runs/online_bench")
+    p.add_argument("--out-dir", default="results/runtime/online")
+    p.add_argument("--resume", action="store_true")
+    p.add_argument("--quiet", action="store_true")
+    a = p.parse_args()
+    if (a.d is None) != (a.d_rl is None):
+        p.error("pass both --d and --d-rl, or neither")
+    runs, out = Path(a.runs_dir), Path(a.out_dir)
+    timing = None
+    results = {}
+    for method in a.methods:
+        run_dir = runs / method
+        cfg = method_config(a, method, timing)
+        print(f"== {method}: {a.duration_s:g} s at the wall clock in {run_dir}", flush=True)
+        s = online.run_online(cfg, run_dir, resume=a.resume)
+        if timing is None:
+            timing = json.loads((run_dir / "timing.json").read_text())
+        results[method] = {**curves(run_dir), "learner": s["learner"], "timing": s["timing"], "runtime": s["runtime"],
+                           "actor": s["actor"], "run_dir": str(run_dir)}
+        r = results[method]
+        print(f"   {len(r['success'])} episodes, success {np.mean(r['success'] or [0]):.2f}, "
+              f"{r['successes_per_hour_last20']:.0f} successes/h (last 20), learner {s['learner'].get('gradient_steps')} "
+              f"steps", flush=True)
+    summary = {"benchmark": "runtime_online", "env": a.env, "env_action_noise": a.env_action_noise,
+               "backbone_latency_ms": a.backbone_latency_ms, "preset": a.preset, "rl_obs": a.rl_obs,
+               "learner": dataclasses.asdict(method_config(a, a.methods[0], timing).learner), "duration_s_per_session": a.duration_s,
+               "d": timing["d"], "d_rl": timing["d_rl"], "H": timing["H"], "e": timing["e"], "rate_hz": timing["rate_hz"],
+               "machine": machine(), "command": "python " + " ".join(sys.argv), "methods": results}
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    plot(summary, out / "summary.png")
+    print(f"wrote {out / 'summary.json'} and {out / 'summary.png'}")
+
+
+if __name__ == "__main__":
+    main()
