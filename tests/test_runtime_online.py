@@ -171,6 +171,9 @@ def test_learner_phases_warmup_offline_then_utd_per_online_transition():
     assert L.due(cfg, L.Progress(transitions=12, offline_steps=40)) == ("online", 0)  # begins now
     assert L.due(cfg, L.Progress(transitions=15, offline_steps=40, online_start=12, online_steps=4)) == ("online", 5)
     assert L.due(cfg, L.Progress(transitions=15, offline_steps=40, online_start=12, online_steps=20)) == ("online", 0)
+    assert online.newer(None, ("a", 1)) and online.newer(("a", 1), ("a", 2)) and not online.newer(("a", 2), ("a", 2))
+    assert online.newer(("a", 9), ("b", 3)), "a restarted learner's older version still replaces a dead one's"
+    assert not online.newer(("a", 9), ("a", 3))
     assert L.blocks(0) == [] and L.blocks(L.ADD_ROWS + 3) == [(0, L.ADD_ROWS), (L.ADD_ROWS, 3)]
     with pytest.raises(ConfigError, match="buffer-capacity"):
         L.LearnerConfig(warmup_transitions=100, buffer_capacity=50)

@@ -239,6 +239,13 @@ class EpisodeWriter:
 HEAVY = ("s_rl", "w", "obs_b", "intermediate", "obs_rl")
 
 
+def newer(have: tuple[str, int] | None, key: tuple[str, int]) -> bool:
+    """Whether publication `key` = (learner session, version) replaces the parameters in use: any
+    from a new learner session (a restarted learner counts from its checkpoint, possibly below what
+    the actor saw), a higher version from the same one."""
+    return have is None or key[0] != have[0] or key[1] > have[1]
+
+
 class OnlineRuntime(realtime.Runtime):
     """The wall-clock runtime as an online actor: syncs pi_rl between decisions, records episodes."""
 
@@ -263,7 +270,7 @@ class OnlineRuntime(realtime.Runtime):
         if msg["params"] is None:
             return False
         key = (msg["session"], msg["version"])
-        if self._have is not None and key[0] == self._have[0] and key[1] <= self._have[1]:
+        if not newer(self._have, key):
             return False
         self.engine.set_policy(L.with_actor_leaves(self.template, msg["params"]), "policy")
         self._have, self.param_version = key, int(msg["version"])
