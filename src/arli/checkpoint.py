@@ -39,11 +39,12 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
 
 def write_json(path: str | Path, obj: Any) -> None:
     """Atomic, indented JSON."""
-    atomic_write_bytes(path, (json.dumps(obj, indent=2, default=_json_default) + "\n").encode())
+    atomic_write_bytes(path, (json.dumps(obj, indent=2, default=json_default) + "\n").encode())
 
 
-def _json_default(x):
-    if isinstance(x, (np.integer, np.floating)):
+def json_default(x):
+    """`json.dumps(default=...)` for numpy scalars and arrays and dataclasses."""
+    if isinstance(x, (np.integer, np.floating, np.bool_)):
         return x.item()
     if isinstance(x, np.ndarray):
         return x.tolist()
@@ -102,7 +103,7 @@ def save(path: str | Path, tree: Any, meta: dict, config: Any = None) -> None:
         "format": FORMAT,
         "version": 1,
         "meta": json.dumps(meta),
-        "config": json.dumps(dataclasses.asdict(config) if config is not None else None, default=_json_default),
+        "config": json.dumps(dataclasses.asdict(config) if config is not None else None, default=json_default),
         "leaves": {str(i): x for i, x in enumerate(leaves)},
     }
     atomic_write_bytes(path, serialization.msgpack_serialize(payload))
@@ -135,7 +136,7 @@ def load(path: str | Path, template: Any, config: Any = None, may_differ: tuple[
         raise ValueError(f"{path} is an incomplete arli checkpoint; {fix}")
     if config is not None:
         saved = json.loads(payload["config"])
-        now = json.loads(json.dumps(dataclasses.asdict(config), default=_json_default))
+        now = json.loads(json.dumps(dataclasses.asdict(config), default=json_default))
         if saved != now:
             diff = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k) and k not in may_differ)
             if diff:

@@ -163,7 +163,9 @@ def init_carry(env: Env, spec: RolloutSpec, key: jax.Array) -> Carry:
     return Carry(env_state, obs, jnp.copy(obs), committed, valid, jnp.asarray(True), f)  # no aliased leaves (donation)
 
 
-def _choose_w(spec, agent, act_mode: ActMode, s_rl, action_dim, key) -> jax.Array:
+def choose_w(spec: RolloutSpec, agent, act_mode: ActMode, s_rl, action_dim: int, key) -> jax.Array:
+    """The noise w of one decision: pi_rl sampled (`policy`) or its mean (`mean`), the warm-up
+    distribution (`warmup`) or the base policy's N(0, I) (`base`)."""
     H = spec.timing.H
     if act_mode == "policy":
         return sac.sample_actions(agent, s_rl, key)
@@ -173,7 +175,7 @@ def _choose_w(spec, agent, act_mode: ActMode, s_rl, action_dim, key) -> jax.Arra
         return dsrl.sample_warmup_noise(key, spec.noise, H, action_dim, spec.b_w)
     if act_mode == "base":
         return dsrl.sample_base_noise(key, spec.noise, H, action_dim)
-    raise ValueError(f"unknown act_mode {act_mode!r}")
+    raise ConfigError(f"act_mode must be policy|mean|warmup|base, got {act_mode!r}")
 
 
 def _play(env: Env, env_state, obs, alive, actions, keys, active=None):
@@ -277,7 +279,7 @@ def run_cycle(
     def decide(obs_rl, cur_committed, cur_valid):
         """pi_rl chooses w from s_rl; the base policy denoises encode(s_{S_j}) from it."""
         s_rl = rl_state(spec, carry.obs_b, cur_committed[:d], obs_rl)  # intermediate actions [d, A]
-        w = _choose_w(spec, agent, "base" if spec.residual else act_mode, s_rl, A, k_w)
+        w = choose_w(spec, agent, "base" if spec.residual else act_mode, s_rl, A, k_w)
         guidance = None
         if spec.rtc is not None:
             prefix = rtc.prefix_weights(H, d, T.e, spec.rtc.schedule, spec.rtc.end)

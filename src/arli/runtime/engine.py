@@ -61,21 +61,10 @@ class Played:
 
 
 def make_pi_rl(spec: sim.RolloutSpec, act_mode: sim.ActMode, action_dim: int) -> Callable:
-    """Jitted `pi(agent, s_rl, key) -> w` for an act mode (the simulator's choices of w)."""
-    H = spec.timing.H
-
-    def pi(agent, s_rl, key):
-        if act_mode == "policy":
-            return sac.sample_actions(agent, s_rl, key)
-        if act_mode == "mean":
-            return sac.sample_actions(agent, s_rl, key, deterministic=True)
-        if act_mode == "warmup":
-            return dsrl.sample_warmup_noise(key, spec.noise, H, action_dim, spec.b_w)
-        if act_mode == "base":
-            return dsrl.sample_base_noise(key, spec.noise, H, action_dim)
+    """Jitted `pi(agent, s_rl, key) -> w` for an act mode (the simulator's `choose_w`)."""
+    if act_mode not in ("policy", "mean", "warmup", "base"):
         raise ConfigError(f"act_mode must be policy|mean|warmup|base, got {act_mode!r}")
-
-    return jax.jit(pi)
+    return jax.jit(lambda agent, s_rl, key: sim.choose_w(spec, agent, act_mode, s_rl, action_dim, key))
 
 
 def cycle_keys(key: jax.Array, n_prologue: int, L: int) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:

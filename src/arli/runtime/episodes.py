@@ -46,7 +46,8 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from arli.checkpoint import atomic_write_bytes
+from arli import metrics
+from arli.checkpoint import atomic_write_bytes, json_default
 
 FORMAT = "arli-episode"
 VERSION = 1
@@ -99,7 +100,7 @@ def to_bytes(ep: Episode) -> bytes:
         raise ValueError(f"episode lacks {missing}; build it with arli.runtime.episodes.from_decisions")
     meta = {"format": FORMAT, "version": VERSION, **ep.meta}
     buf = io.BytesIO()
-    np.savez(buf, meta=np.array(json.dumps(meta, default=_json_default)), **ep.arrays)
+    np.savez(buf, meta=np.array(json.dumps(meta, default=json_default)), **ep.arrays)
     return buf.getvalue()
 
 
@@ -216,22 +217,8 @@ def concat_transitions(eps: Iterable[Episode]) -> dict[str, np.ndarray]:
 
 
 def successes_per_hour(records: list[dict], window: int = 20) -> float:
-    """Throughput of the last `window` ended episodes (`success`, `duration_s` each): successes per
-    hour of robot time, a failure counted at twice the mean success duration (0 without a success)."""
+    """Throughput of the last `window` ended episodes (`success`, `duration_s` each): the paper's
+    successes per hour (`arli.metrics.successes_per_hour`)."""
     ended = [r for r in records if r.get("finished", True)][-window:]
-    wins = [float(r["duration_s"]) for r in ended if r["success"]]
-    if not wins:
-        return 0.0
-    fails = len(ended) - len(wins)
-    total_s = sum(wins) + fails * 2.0 * float(np.mean(wins))
-    return 3600.0 * len(wins) / total_s
+    return metrics.successes_per_hour([float(r["duration_s"]) for r in ended], [bool(r["success"]) for r in ended])
 
-
-def _json_default(x):
-    if isinstance(x, (np.integer, np.floating, np.bool_)):
-        return x.item()
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if dataclasses.is_dataclass(x):
-        return dataclasses.asdict(x)
-    raise TypeError(f"cannot serialise {type(x).__name__} in episode meta")
