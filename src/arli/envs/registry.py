@@ -10,8 +10,9 @@ from arli.envs.base import Env
 
 
 def make_env(name: str, action_noise: float = 0.0) -> Env:
-    """`toy` or `kinetix/<level name or level JSON path>`; `action_noise` is the std of Gaussian
-    noise a Kinetix level adds to every action (the RTC benchmark's 0.1)."""
+    """`toy`, `kinetix/<level name or level JSON path>` or `aloha/transfer_cube` (MuJoCo, the
+    `aloha` extra; host-side, driven by the runtime's engine); `action_noise` is the std of
+    Gaussian noise a Kinetix level adds to every action (the RTC benchmark's 0.1)."""
     if action_noise and not name.startswith("kinetix/"):
         raise ConfigError(f"env_action_noise applies to Kinetix levels, not to {name!r}; leave it at 0")
     if name == "toy":
@@ -22,12 +23,18 @@ def make_env(name: str, action_noise: float = 0.0) -> Env:
         from arli.envs.kinetix import KinetixConfig, make_kinetix
 
         return make_kinetix(KinetixConfig(level=name.removeprefix("kinetix/"), action_noise=action_noise))
-    raise ConfigError(f"unknown env {name!r}; use 'toy' or 'kinetix/<level>' (e.g. kinetix/l/mjc_swimmer)")
+    if name == "aloha/transfer_cube":
+        try:
+            from arli.envs.aloha import AlohaConfig, make_aloha
+        except ImportError as err:
+            raise ConfigError(f"{name} needs the aloha extra: pip install -e '.[aloha]' ({err})") from err
+        return make_aloha(AlohaConfig())
+    raise ConfigError(f"unknown env {name!r}; use 'toy', 'kinetix/<level>' (e.g. kinetix/l/mjc_swimmer) or 'aloha/transfer_cube'")
 
 
 def shipped_policy_name(env_name: str) -> str:
     """File name of the base policy shipped for an env."""
-    return env_name.replace("kinetix/", "kinetix_").replace("/", "_").replace(".json", "") + ".msgpack"
+    return env_name.replace("kinetix/", "kinetix_").replace("aloha/", "aloha_").replace("/", "_").replace(".json", "") + ".msgpack"
 
 
 def base_policy_path(env_name: str, override: str | None = None) -> Path:
