@@ -103,10 +103,14 @@ PRESETS: dict[str, FinetuneConfig] = {
         eval_every=10_000, eval_episodes=50, eval_sampled=True, buffer_capacity=100_000, seeds=(0, 1, 2),
     ),
     # The toy task on 2 CPU cores: 2 critics, 2x128 nets, UTD 2, 8 envs per seed.
+    # Residual RL there: the same networks, UTD 1 per step, and an actor lr of 1e-4 instead of the
+    # paper's 1e-6, which moves a residual too little for a 30k-step budget.
     "cpu_toy": FinetuneConfig(
         env="toy", timing=Timing(H=8, e=4, d=4, d_rl=1), noise=NoiseConfig("repeated", 1.0),
         rtc=RTCConfig("exp", 5.0),
         sac=SACConfig(hidden=128, depth=2, num_critics=2, batch_size=256, utd=2, b_w=1.0),
+        residual_sac=dataclasses.replace(residual.PAPER_KINETIX_RESIDUAL_SAC, hidden=128, depth=2, num_critics=2,
+                                         utd=1, actor_lr=1e-4),
         gamma=0.99, num_envs=8, env_steps=30_000, warmup_transitions=512, eval_every=4_000,
         eval_episodes=256, buffer_capacity=20_000, seeds=(0, 1, 2),
     ),
