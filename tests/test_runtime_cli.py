@@ -14,7 +14,8 @@ from arli.runtime.server import PolicyServer, ServerConfig
 
 def test_arli_robot_in_process_writes_its_report(tmp_path):
     out = tmp_path / "report.json"
-    cli.main(["robot", "--env", "toy", "--duration-s", "1.5", "--out", str(out)])
+    # d fixed: a delay measured on a loaded CI machine may not fit e = 4 (that refusal is tested elsewhere)
+    cli.main(["robot", "--env", "toy", "--duration-s", "1.5", "--d", "3", "--d-rl", "1", "--out", str(out)])
     r = json.loads(out.read_text())
     assert r["steps"] == 75 and r["rate_hz"] == 50.0 and r["backend"] == "in-process"
     assert r["episodes"] >= 1 and r["transitions"] > 0  # toy episodes are 40 steps: they end and restart

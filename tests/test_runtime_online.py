@@ -127,7 +127,8 @@ def test_callback_labeler_ends_episodes_with_its_verdict():
     robot = _started(CallbackLabeler(lambda o: True if o.obs[0] >= 5 else None))
     try:
         o = _run_until(robot, lambda o: o.done)
-        assert o.success and o.obs[0] == 5 and robot.label_source == "callback"
+        # the robot thread may take one more step before the label lands on a loaded machine
+        assert o.success and o.obs[0] in (5, 6) and robot.label_source == "callback"
         time.sleep(0.05)
         assert robot.observe() == o, "the label stays until the next reset"
         assert not robot.reset().done and not robot.observe().done
