@@ -3,22 +3,56 @@ measured d and d_rl, and action continuity at chunk boundaries vs within chunks.
 
     python benchmarks/runtime.py [--env kinetix/l/mjc_swimmer] [--duration-s 120] [--rate-hz 50]
         [--backbone-latency-ms 0] [--server host:port] [--out results/runtime/summary.json]
+        [--online-preset kinetix_real_cpu [--method arli_rtc] [--warmup-transitions 100] [--offline-steps 400]]
 
 Runs `arli robot` (the shipped base policy in this process unless --server) and writes its report
-with the machine and the command. Timings depend on the machine and its load; nothing is asserted.
+with the machine and the command. With `--online-preset` it runs `arli online` instead: the same
+control loop as the actor, with the SAC learner training in its own process on the same machine
+(a short warm-up so that it trains for nearly all of the run); `learner_updates_per_s` is its rate
+over the rows of learner/metrics.jsonl after the warm-up, and `details.learner_training_s` says for
+how long it trained. Timings depend on the machine and its load; nothing is asserted.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import shutil
 import sys
 from pathlib import Path
 
+from arli import checkpoint
 from arli.experiments.compare import machine
+from arli.runtime import online
 from arli.runtime.cli import RobotArgs, robot
 
-KEYS = ("rate_hz", "duration_s", "steps", "jitter_ms", "deadline_misses", "latency_ms", "d", "d_rl", "max_action_jump")
+KEYS = ("rate_hz", "duration_s", "steps", "jitter_ms", "deadline_misses", "latency_ms", "d", "d_rl", "learner_updates_per_s",
+        "max_action_jump")
+
+
+def learner_rate(run_dir: Path) -> tuple[float, float]:
+    """Gradient steps per second and seconds of training, over the learner's rows after warm-up."""
+    rows = [r for r in checkpoint.read_jsonl(run_dir / "learner" / "metrics.jsonl") if r["learner/phase"] != "warmup"]
+    if len(rows) < 2:
+        return 0.0, 0.0
+    dt = rows[-1]["time"] - rows[0]["time"]
+    return (rows[-1]["learner/gradient_steps"] - rows[0]["learner/gradient_steps"]) / max(dt, 1e-9), dt
+
+
+def online_report(a: argparse.Namespace) -> dict:
+    """One `arli online` session in a fresh run directory: the actor's realtime report with the learner's rate."""
+    base = online.get_preset(a.online_preset)
+    lc = dataclasses.replace(base.learner, warmup_transitions=a.warmup_transitions, offline_steps=a.offline_steps)
+    cfg = dataclasses.replace(base, env=a.env, duration_s=a.duration_s, rate_hz=a.rate_hz, method=a.method,
+                              backbone_latency_ms=a.backbone_latency_ms, learner=lc)
+    run_dir = Path(a.run_dir)
+    shutil.rmtree(run_dir, ignore_errors=True)
+    s = online.run_online(cfg, run_dir)
+    rate, trained = learner_rate(run_dir)
+    return {**s["runtime"], "duration_s": a.duration_s, "learner_updates_per_s": rate, "learner_training_s": trained,
+            "learner_gradient_steps": s["learner"].get("gradient_steps"), "method": a.method, "preset": a.online_preset,
+            "run_dir": str(run_dir)}
 
 
 def main() -> None:
@@ -30,9 +64,18 @@ def main() -> None:
     p.add_argument("--server", default=None)
     p.add_argument("--no-rtc", action="store_true")
     p.add_argument("--out", default="results/runtime/summary.json")
+    p.add_argument("--online-preset", default=None, help="run `arli online` with this preset: the learner trains beside")
+    p.add_argument("--method", default="arli_rtc")
+    p.add_argument("--warmup-transitions", type=int, default=100)
+    p.add_argument("--offline-steps", type=int, default=400)
+    p.add_argument("--run-dir", default="runs/runtime_bench")
     a = p.parse_args()
-    report = robot(RobotArgs(env=a.env, duration_s=a.duration_s, rate_hz=a.rate_hz, server=a.server, rtc=not a.no_rtc,
-                             backbone_latency_ms=a.backbone_latency_ms))
+    if a.online_preset:
+        report = online_report(a)
+    else:
+        report = robot(RobotArgs(env=a.env, duration_s=a.duration_s, rate_hz=a.rate_hz, server=a.server, rtc=not a.no_rtc,
+                                 backbone_latency_ms=a.backbone_latency_ms))
+        report["learner_updates_per_s"] = None  # no learner in this mode
     summary = {k: report[k] for k in KEYS} | {"machine": machine(), "command": "python " + " ".join(sys.argv)}
     summary["details"] = {k: v for k, v in report.items() if k not in KEYS}
     summary["details"]["env"] = a.env

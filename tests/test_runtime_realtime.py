@@ -118,3 +118,28 @@ def test_late_chunks_are_counted_misses_not_a_stall_or_a_jump_and_the_runtime_re
     tail = rt.decisions[-5:]
     assert all(d["ready_step"] <= d["due_step"] for d in tail), tail
     assert all(p.how == "committed" for _, _, p in rt.played[-10:])
+
+
+def test_a_server_that_goes_away_leaves_the_robot_holding(backend):
+    """The policy server stops mid-run: the control loop keeps its clock, the robot holds for the
+    rest of the run, and the run ends with the worker's error instead of hanging."""
+    import threading
+
+    from arli.runtime.client import PolicyClient, RemoteBackend
+    from arli.runtime.server import PolicyServer, ServerConfig
+
+    backend.warmup(5.0)
+    server = PolicyServer(backend, ServerConfig(port=0))
+    port = server.start()
+    remote = RemoteBackend(PolicyClient("127.0.0.1", port, timeout_s=2.0))
+    spec = sim.RolloutSpec(timing=Timing(8, 4, 2, 1), rtc=sim.RTCConfig())
+    robot = SimulatedRobot(LONG)
+    threading.Timer(1.0, server.stop).start()
+    t0 = time.perf_counter()
+    with pytest.raises(RuntimeError, match="inference worker failed"):
+        R.run(robot, remote, spec, R.RealtimeConfig(duration_s=3.0, d=2, d_rl=1))
+    assert time.perf_counter() - t0 >= 3.0, "the loop ran its whole duration"
+    steps = robot.observe().step
+    log = np.asarray(robot._state.log)[:steps]
+    assert steps >= 140, steps  # ~150 ticks at 50 Hz: the robot was stepped throughout
+    np.testing.assert_array_equal(log[-50:], np.full((50, 2), -5.0))  # the last second: holding

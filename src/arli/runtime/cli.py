@@ -67,6 +67,8 @@ class RobotArgs:
     """Task the simulated robot runs."""
     env_action_noise: float = 0.0
     """Gaussian action noise of a Kinetix level (RTC's benchmark: 0.1)."""
+    robot: str | None = None
+    """`module:factory` of a LeRobot robot (`arli.runtime.lerobot`) driven instead of the simulated --env."""
     base_policy: str | None = None
     """A flow policy file (default: the one shipped for --env); unused with --server."""
     server: str | None = None
@@ -100,7 +102,12 @@ def robot(args: RobotArgs) -> dict:
     from arli.runtime import realtime
     from arli.runtime.robot import SimulatedRobot
 
-    env = registry.make_env(args.env, args.env_action_noise)
+    if args.robot:
+        from arli.runtime import lerobot
+
+        bot = lerobot.load(args.robot)
+    else:
+        bot = SimulatedRobot(registry.make_env(args.env, args.env_action_noise), seed=args.seed)
     if args.server:
         from arli.runtime.client import PolicyClient, RemoteBackend
 
@@ -111,15 +118,16 @@ def robot(args: RobotArgs) -> dict:
     else:
         backend = load_backend(args.env, args.base_policy, args.backbone_latency_ms)
     m = backend.metadata
-    if m.obs_shape != (env.obs_dim,) or m.action_dim != env.action_dim:
-        raise ConfigError(f"the policy takes obs {m.obs_shape} and gives {m.action_dim} actions; {args.env} has "
-                          f"obs ({env.obs_dim},) and {env.action_dim}; pass the matching --base-policy or --env")
+    if m.obs_shape != (bot.obs_dim,) or m.action_dim != bot.action_dim:
+        raise ConfigError(f"the policy takes obs {m.obs_shape} and gives {m.action_dim} actions; the robot "
+                          f"({args.robot or args.env}) has obs ({bot.obs_dim},) and {bot.action_dim}; pass the "
+                          f"matching --base-policy, --env or --robot")
     # d and d_rl are placeholders here: the runtime measures them (or takes --d/--d-rl)
     timing = Timing(H=m.H, e=args.e, d=min(args.e, m.H - args.e), d_rl=0)
     spec = sim.RolloutSpec(timing=timing, rl_state=args.rl_state, rtc=sim.RTCConfig() if args.rtc else None)
     config = realtime.RealtimeConfig(rate_hz=args.rate_hz, duration_s=args.duration_s, d=args.d, d_rl=args.d_rl,
                                      margin_ticks=args.margin_ticks, seed=args.seed)
-    report, _ = realtime.run(SimulatedRobot(env, seed=args.seed), backend, spec, config)
+    report, _ = realtime.run(bot, backend, spec, config)
     report["backend"] = f"server {args.server}" if args.server else "in-process"
     report["backbone_latency_ms"] = args.backbone_latency_ms
     print(json.dumps({k: v for k, v in report.items() if k != "calibration"}, indent=1))
@@ -140,7 +148,7 @@ class Online:
     """Online RL at the wall clock: robot loop (actor) + SAC learner process; resumable from its directory."""
 
     config: tyro.conf.OmitSubcommandPrefixes[OnlinePreset] = online_.PRESETS["paper_real"]
-    """The run configuration: a preset (paper-real, kinetix-real, debug-toy), then its overrides."""
+    """The run configuration: a preset (paper-real, kinetix-real, kinetix-real-cpu, debug-toy), then its overrides."""
     run_dir: str | None = None
     """Run directory (default runs/online/<env>_<method>)."""
     resume: bool = False

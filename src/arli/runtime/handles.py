@@ -63,6 +63,7 @@ def local_learner_main(cfg: L.LearnerConfig, run_dir: str, obs_dim: int, w_dim: 
     """Entry point of the local learner process: open its checkpoint, add new episodes, compile,
     send hello, train until `stop_event` (then add what was recorded and checkpoint)."""
     L.exit_with_parent(parent_pid)
+    L.yield_cpu(cfg)
     if jax_cache_dir:
         jax.config.update("jax_compilation_cache_dir", jax_cache_dir)
     lr = L.Learner(cfg, run_dir, obs_dim, w_dim)

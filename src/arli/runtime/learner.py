@@ -73,6 +73,11 @@ class LearnerConfig:
     """Seconds between rows of learner/metrics.jsonl."""
     seed: int = 0
     """Seed of the agent's initialisation and of the minibatch keys."""
+    nice: int = 10
+    """Niceness added to the learner's own process: on a machine it shares with the robot loop,
+    the loop gets the CPU first (0: equal priority)."""
+    cores: tuple[int, ...] | None = None
+    """CPU cores a local learner process runs on (None: those of the process that starts it)."""
 
     def __post_init__(self):
         if self.warmup_transitions < 1:
@@ -85,7 +90,7 @@ class LearnerConfig:
             raise ConfigError("checkpoint_every_s, poll_s and log_every_s must be > 0")
 
 
-RESUMABLE_CHANGES = ("block_steps", "checkpoint_every_s", "poll_s", "log_every_s")
+RESUMABLE_CHANGES = ("block_steps", "checkpoint_every_s", "poll_s", "log_every_s", "nice", "cores")
 """Learner fields a resumed run may change; the rest must match its checkpoint."""
 
 
@@ -328,6 +333,14 @@ class Learner:
         return dataclasses.asdict(self.progress)
 
 
+def yield_cpu(cfg: LearnerConfig) -> None:
+    """Lower this (learner) process's priority by `cfg.nice` and move it to `cfg.cores`."""
+    if cfg.nice:
+        os.nice(cfg.nice)
+    if cfg.cores:
+        os.sched_setaffinity(0, set(cfg.cores))
+
+
 def exit_with_parent(parent: int) -> None:
     """Exit this process when the process that started it is gone (no orphaned learner)."""
     def watch():
@@ -344,6 +357,7 @@ class RayLearner:
     while `latest`, `put_episode` and `stop` are served in others (max_concurrency >= 3)."""
 
     def __init__(self, cfg: LearnerConfig, run_dir: str, obs_dim: int, w_dim: int):
+        yield_cpu(cfg)
         self.learner = Learner(cfg, run_dir, obs_dim, w_dim)
         self.learner.open()
         self.learner.ingest()

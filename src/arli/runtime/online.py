@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import queue
 import threading
 import time
@@ -55,6 +56,9 @@ class OnlineConfig:
     """Task the simulated robot runs."""
     env_action_noise: float = 0.0
     """Gaussian action noise of a Kinetix level (RTC's benchmark: 0.1)."""
+    robot: str | None = None
+    """`module:factory` of a LeRobot robot (`arli.runtime.lerobot`) run instead of the simulated
+    --env (which then only names the shipped base policy); label episodes by key or callback."""
     base_policy: str | None = None
     """A flow policy file (default: the one shipped for --env)."""
     backbone_latency_ms: float = 0.0
@@ -96,6 +100,9 @@ class OnlineConfig:
     """Run the learner as a Ray actor ("local", "auto", "ray://host:port"); None: a local process."""
     learner_num_gpus: float = 0.0
     """GPUs the Ray learner asks for."""
+    split_cores: bool = False
+    """The actor keeps the first CPU core this process may use and a local learner gets the others
+    (needs two or more): on a machine both share, the robot loop never waits for the learner's threads."""
     learner_restarts: int = 3
     """Times a learner that dies is restarted from its checkpoint during a session."""
     startup_timeout_s: float = 600.0
@@ -112,11 +119,15 @@ class OnlineConfig:
             raise ConfigError("set both d and d_rl, or neither (both measured)")
         if self.duration_s <= 0 or self.e < 1:
             raise ConfigError(f"need duration_s > 0 and e >= 1, got {self.duration_s}, {self.e}")
+        if self.robot is not None and self.labeler == "env":
+            raise ConfigError("a LeRobot robot has no success signal of its own: pass --labeler key (s / f on stdin) "
+                              "or callback")
         if self.max_episode_s is not None and self.max_episode_s <= 0:
             raise ConfigError(f"max_episode_s must be > 0 or None, got {self.max_episode_s}")
 
 
 RESUMABLE_CHANGES = ("duration_s", "labeler", "max_episode_s", "ray_address", "learner_num_gpus", "learner_restarts",
+                     "split_cores",
                      "startup_timeout_s", "verbose", "calibration_calls", "margin_ticks",
                      *(f"learner.{k}" for k in L.RESUMABLE_CHANGES))
 """Fields a resumed run may change (`learner.*` as dotted names); everything else must match."""
@@ -132,6 +143,14 @@ PRESETS: dict[str, OnlineConfig] = {
     # env's action noise 0.1 and an emulated 40 ms backbone (d = 4 measured at 50 Hz); the benchmark's setting.
     "kinetix_real": OnlineConfig(env="kinetix/l/mjc_swimmer", env_action_noise=0.1, backbone_latency_ms=40.0, e=4,
                                  rtc=sim.RTCConfig("exp", 5.0)),
+    # kinetix_real sized for a 2-core CPU (DESIGN.md section 10): 2 critics and UTD 4 (12.5
+    # transitions/s need 50 gradient steps/s), 600 warm-up transitions and 2,400 offline steps (the
+    # real-world table's 20 steps per warm-up transition cut to UTD 4); the actor on one core, the
+    # learner on the other.
+    "kinetix_real_cpu": OnlineConfig(env="kinetix/l/mjc_swimmer", env_action_noise=0.1, backbone_latency_ms=40.0, e=4,
+                                     rtc=sim.RTCConfig("exp", 5.0), split_cores=True,
+                                     learner=L.LearnerConfig(sac=dataclasses.replace(dsrl.PAPER_REAL_SAC, num_critics=2, utd=4),
+                                                             warmup_transitions=600, offline_steps=2400)),
     # Seconds on the toy task: tiny nets, 16 warm-up transitions, 20 offline steps.
     "debug_toy": OnlineConfig(env="toy", e=4, d=4, d_rl=1, duration_s=6.0, rtc=sim.RTCConfig("exp", 5.0),
                               learner=L.LearnerConfig(sac=_DEBUG_SAC, warmup_transitions=16, offline_steps=20,
@@ -143,6 +162,7 @@ PRESETS: dict[str, OnlineConfig] = {
 PRESET_DOCS = {
     "paper_real": "the paper's real-world table (H 50 / e 20, 1,200 warm-up transitions clipped to 0.5, 24k offline steps)",
     "kinetix_real": "the real-world learner recipe on the simulated Kinetix swimmer with a 40 ms emulated backbone (d = 4 at 50 Hz)",
+    "kinetix_real_cpu": "kinetix_real for a 2-core CPU: 2 critics, UTD 4, 600 warm-up transitions, 2,400 offline steps, split cores",
     "debug_toy": "seconds on the toy task (tiny nets, 16 warm-up transitions, 20 offline steps)",
 }
 """One line per preset (the CLI's subcommand help)."""
@@ -321,12 +341,22 @@ def _session_seed(seed: int, first_index: int) -> int:
     return int(seed) * 1_000_003 + int(first_index)
 
 
+def make_robot(cfg: OnlineConfig, seed: int):
+    """The robot the actor drives: a LeRobot robot (`--robot`) or the simulated `--env`."""
+    from arli.envs import registry
+    from arli.runtime.robot import SimulatedRobot
+
+    if cfg.robot:
+        from arli.runtime import lerobot
+
+        return lerobot.load(cfg.robot)
+    return SimulatedRobot(registry.make_env(cfg.env, cfg.env_action_noise), seed=seed)
+
+
 def run_online(cfg: OnlineConfig, run_dir: str | Path, resume: bool = False,
                success_fn: Callable[[Observation], bool | None] | None = None) -> dict:
     """One actor session with its learner (module docstring); returns the summary (summary.json)."""
-    from arli.envs import registry
     from arli.runtime.cli import load_backend
-    from arli.runtime.robot import SimulatedRobot
 
     run_dir = Path(run_dir)
     cfg_path, timing_path = run_dir / "config.json", run_dir / "timing.json"
@@ -339,12 +369,15 @@ def run_online(cfg: OnlineConfig, run_dir: str | Path, resume: bool = False,
     run_dir.mkdir(parents=True, exist_ok=True)
     checkpoint.write_json(cfg_path, checkpoint.config_record(cfg))
 
-    env = registry.make_env(cfg.env, cfg.env_action_noise)
+    first_index = episodes.next_index(run_dir)
+    seed = _session_seed(cfg.seed, first_index)
+    inner = make_robot(cfg, seed)
     backend = load_backend(cfg.env, cfg.base_policy, cfg.backbone_latency_ms)
     m = backend.metadata
-    if m.obs_shape != (env.obs_dim,) or m.action_dim != env.action_dim:
-        raise ConfigError(f"the policy takes obs {m.obs_shape} and gives {m.action_dim} actions; {cfg.env} has obs "
-                          f"({env.obs_dim},) and {env.action_dim}; pass the matching --base-policy or --env")
+    if m.obs_shape != (inner.obs_dim,) or m.action_dim != inner.action_dim:
+        raise ConfigError(f"the policy takes obs {m.obs_shape} and gives {m.action_dim} actions; the robot "
+                          f"({cfg.robot or cfg.env}) has obs ({inner.obs_dim},) and {inner.action_dim}; pass the "
+                          f"matching --base-policy, --env or --robot")
     spec = online_spec(cfg, m.H, rl_features(cfg))
     d, d_rl = cfg.d, cfg.d_rl
     if timing_path.exists():
@@ -353,14 +386,19 @@ def run_online(cfg: OnlineConfig, run_dir: str | Path, resume: bool = False,
             raise ConfigError(f"{run_dir} was recorded with d={rec['d']}, d_rl={rec['d_rl']} (pi_rl's state depends on "
                               f"d); resume without --d/--d-rl or with those values")
         d, d_rl = rec["d"], rec["d_rl"]
-    first_index = episodes.next_index(run_dir)
-    seed = _session_seed(cfg.seed, first_index)
     rcfg = realtime.RealtimeConfig(rate_hz=cfg.rate_hz, duration_s=cfg.duration_s, d=d, d_rl=d_rl,
                                    margin_ticks=cfg.margin_ticks, calibration_calls=cfg.calibration_calls, seed=seed)
     max_steps = None if cfg.max_episode_s is None else max(1, int(round(cfg.max_episode_s * cfg.rate_hz)))
-    robot = LabeledRobot(SimulatedRobot(env, seed=seed), make_labeler(cfg.labeler, success_fn), max_steps)
-    handle = (RayLearnerHandle(cfg.learner, run_dir, cfg.ray_address, cfg.learner_num_gpus, cfg.learner_restarts)
-              if cfg.ray_address else LocalLearner(cfg.learner, run_dir, cfg.learner_restarts))
+    robot = LabeledRobot(inner, make_labeler(cfg.labeler, success_fn), max_steps)
+    learner_cfg, all_cpus = cfg.learner, None
+    if cfg.split_cores and not cfg.ray_address:
+        cpus = sorted(os.sched_getaffinity(0))
+        if len(cpus) < 2:
+            raise ConfigError(f"split_cores needs two or more CPU cores, this process may use {cpus}; drop --split-cores")
+        all_cpus, learner_cfg = set(cpus), dataclasses.replace(cfg.learner, cores=tuple(cpus[1:]))
+        os.sched_setaffinity(0, {cpus[0]})  # the actor's threads; the learner process moves to the others
+    handle = (RayLearnerHandle(learner_cfg, run_dir, cfg.ray_address, cfg.learner_num_gpus, cfg.learner_restarts)
+              if cfg.ray_address else LocalLearner(learner_cfg, run_dir, cfg.learner_restarts))
     writer = EpisodeWriter(run_dir, handle.put_episode)
     held: dict[str, Any] = {}
     session = {"first_index": first_index, "seed": seed, "started_at": time.time()}
@@ -373,7 +411,7 @@ def run_online(cfg: OnlineConfig, run_dir: str | Path, resume: bool = False,
         if not timing_path.exists():
             checkpoint.write_json(timing_path, {"H": T.H, "e": T.e, "d": T.d, "d_rl": T.d_rl, "mode": T.mode,
                                                 "rate_hz": cfg.rate_hz, "measured": cfg.d is None})
-        obs_dim, w_dim = engine.spec.rl_state_dim(env.obs_dim, engine.A), engine.spec.w_dim(engine.A)
+        obs_dim, w_dim = engine.spec.rl_state_dim(inner.obs_dim, engine.A), engine.spec.w_dim(engine.A)
         handle.start(obs_dim, w_dim)
         held["handle_started"] = True
         hello = handle.wait_ready(cfg.startup_timeout_s)
@@ -382,7 +420,7 @@ def run_online(cfg: OnlineConfig, run_dir: str | Path, resume: bool = False,
         engine.choose_w(jnp.zeros(obs_dim, jnp.float32), jax.random.PRNGKey(0))
         engine.set_policy(None, "warmup")
         engine.latency_ms.clear()
-        rt = OnlineRuntime(robot_, engine, config, handle, template, writer, first_index, meta, env.obs_dim, cfg.verbose)
+        rt = OnlineRuntime(robot_, engine, config, handle, template, writer, first_index, meta, inner.obs_dim, cfg.verbose)
         rt.apply(hello)
         session["learner_at_start"] = dict(rt.learner_status)
         held["rt"] = rt
@@ -398,6 +436,8 @@ def run_online(cfg: OnlineConfig, run_dir: str | Path, resume: bool = False,
         finally:
             if held.get("handle_started"):
                 progress = handle.stop()
+            if all_cpus:
+                os.sched_setaffinity(0, all_cpus)
     rt: OnlineRuntime = held["rt"]
     actor = {"actor/param_syncs": rt.syncs, "actor/param_version": rt.param_version,
              "actor/first_params_digest": rt.first_digest, "actor/last_params_digest": rt.last_digest,
@@ -429,6 +469,5 @@ def summarise(run_dir: Path, cfg: OnlineConfig, progress: dict, actor: dict, rep
         "episode/transitions": int(sum(r.get("transitions", 0) for r in metas)),
         "learner": {**{k: v for k, v in progress.items() if k != "episodes"}, "episodes": len(progress.get("episodes", []))},
         "actor": actor,
-        "runtime": {k: report.get(k) for k in ("rate_hz", "steps", "d", "d_rl", "H", "e", "deadline_misses", "late_chunks",
-                                               "jitter_ms", "latency_ms")},
+        "runtime": {k: v for k, v in report.items() if k != "calibration"},  # this session's realtime report
     }

@@ -27,6 +27,7 @@ wall clock runs `first_chunk="hold"`.
 from __future__ import annotations
 
 import dataclasses
+import gc
 import math
 import sys
 import threading
@@ -74,6 +75,9 @@ class RealtimeConfig:
     switch_interval_ms: float = 1.0
     """Python's thread switch interval during the run (its default 5 ms delays the control loop
     whenever the worker holds the interpreter); restored afterwards."""
+    spin_ms: float = 0.5
+    """The control loop sleeps until this long before a tick, then waits on the clock (an OS
+    sleep wakes up late by up to a scheduler slice when the machine is busy)."""
 
     def __post_init__(self):
         if not 1.0 <= self.rate_hz <= 1000.0:
@@ -234,14 +238,16 @@ class Runtime:
     def _control(self, origin: float, g_start: int, n_ticks: int, play_engine: bool = True) -> int:
         """Ticks `g_start .. g_start + n_ticks - 1` of the robot's clock (tick g at origin + g P);
         returns the next tick. Without `play_engine` the robot holds (calibration)."""
-        P, eng = self.config.period_s, self.engine
+        P, eng, spin = self.config.period_s, self.engine, self.config.spin_ms / 1000.0
         t, episode, prev_step = 0, self.clock.episode, 0
         keep = self.T.H + self.T.d + 2 * self.T.cycle_length  # observations the worker may still ask for
         for g in range(g_start, g_start + n_ticks):
             target = origin + g * P
-            delay = target - time.perf_counter()
+            delay = target - time.perf_counter() - spin
             if delay > 0:
                 time.sleep(delay)
+            while time.perf_counter() < target:
+                pass
             self.jitter_ms.append((time.perf_counter() - target) * 1000.0)
             o = self.robot.observe()
             if self.worker_error is not None:  # no more chunks will come: hold until the end
@@ -358,6 +364,15 @@ class Runtime:
             out["within_chunk" if same else "boundary"].append(jump)
         return out
 
+    def worst_tick(self) -> dict:
+        """The latest tick of the run: its index, lateness and the episode step it played (0: the
+        tick that also closed an episode and reset the robot)."""
+        if not self.jitter_ms or len(self.played) != len(self.jitter_ms):
+            return {}
+        i = int(np.argmax(self.jitter_ms))
+        return {"tick": i, "late_ms": float(self.jitter_ms[i]), "episode_step": int(self.played[i][1]),
+                "ticks_over_one_period": int(np.sum(np.asarray(self.jitter_ms) > 1000.0 * self.config.period_s))}
+
     def report(self) -> dict:
         """The run's metrics (module docstring)."""
         eng, jit = self.engine, np.asarray(self.jitter_ms or [np.nan])
@@ -369,6 +384,7 @@ class Runtime:
             "episodes": len(self.episodes),
             "successes": sum(e["success"] for e in self.episodes),
             "jitter_ms": {"p50": float(np.percentile(jit, 50)), "p99": float(np.percentile(jit, 99)), "max": float(np.max(jit))},
+            "worst_tick": self.worst_tick(),
             "deadline_misses": eng.counts["deadline_misses"],
             "fallback_ticks": eng.counts["fallback_ticks"],
             "hold_ticks": eng.counts["hold_ticks"],
@@ -427,10 +443,13 @@ def run(robot: Robot, backend: BasePolicy, spec: sim.RolloutSpec, config: Realti
         rt = make_runtime(robot, engine, config)
         robot.reset()
         engine.start_episode(robot.hold())
+        gc.collect()
+        gc.freeze()  # what exists now (compiled programs, params) is never scanned again: shorter collector pauses
         g = max(g, math.ceil((time.perf_counter() + 0.01 - origin) / P))
         before = robot.stats() if hasattr(robot, "stats") else {}
         out = rt.run(origin, g, int(round(config.duration_s * config.rate_hz)))
     finally:
+        gc.unfreeze()
         robot.stop()
         sys.setswitchinterval(switch)
     out.update(duration_s=config.duration_s, calibration=calibration, margin_ticks=config.margin_ticks,

@@ -74,21 +74,103 @@ class Robot(Protocol):
         ...
 
 
-class SimulatedRobot:
-    """An arli env stepped in real time by a background thread (module docstring)."""
+class ClockedRobot:
+    """A robot stepped by a background thread at the control rate, half a period after each control
+    tick (so a command sent at tick k is applied at step k); a step more than a period late is
+    skipped, not caught up (counted as an overrun). Subclasses define `_step_once`."""
 
-    def __init__(self, env: Env, seed: int = 0):
-        self.env, self.obs_dim, self.action_dim = env, env.obs_dim, env.action_dim
-        self._step_fn, self._reset_fn, self._hold_fn = env_programs(env)
-        self._rng = jax.random.PRNGKey(seed)
+    def __init__(self, obs_dim: int, action_dim: int):
+        self.obs_dim, self.action_dim = obs_dim, action_dim
         self._lock = threading.Lock()
         self._thread: threading.Thread | None = None
         self._running = False
-        self._episodes = 0
         self._command: np.ndarray | None = None
         self._fresh = False
+        self._obs: Observation | None = None
+        self._hold = np.zeros(action_dim, np.float32)
         self.stale_steps = self.dropped_commands = self.overruns = self.steps_total = 0
         self.step_ms: list[float] = []
+
+    def _step_once(self) -> None:
+        raise NotImplementedError
+
+    def observe(self) -> Observation:
+        """The latest observation (thread-safe)."""
+        with self._lock:
+            return self._obs
+
+    def act(self, action: np.ndarray) -> None:
+        """Command for the next step; replaces a command not yet applied (counted)."""
+        a = np.asarray(action, np.float32)
+        if a.shape != (self.action_dim,):
+            raise ValueError(f"action of shape {a.shape}; this robot takes ({self.action_dim},)")
+        with self._lock:
+            if self._fresh:
+                self.dropped_commands += 1
+            self._command, self._fresh = a, True
+
+    def hold(self) -> np.ndarray:
+        """The hold action in the current state."""
+        with self._lock:
+            return self._hold
+
+    def _take_command(self) -> np.ndarray:
+        """The command to apply now: the newest one (repeated, counted as stale, if none came since the
+        last step), the hold action before any; under the lock."""
+        a = self._command if self._command is not None else self._hold
+        if not self._fresh:
+            self.stale_steps += 1
+        self._fresh = False
+        return a
+
+    def _loop(self, origin: float, period: float) -> None:
+        k = 0
+        while self._running:
+            target = origin + k * period
+            delay = target - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            elif delay < -period:  # more than a period late: skip the missed steps, do not catch up
+                self.overruns += 1
+                k = int((time.perf_counter() - origin) / period) + 1
+                continue
+            if not self._running:
+                break
+            self._step_once()
+            k += 1
+
+    def start(self, origin: float, period_s: float) -> None:
+        """Step at `origin + period_s / 2 + k period_s`, half a period after each control tick."""
+        if self._thread is not None:
+            raise RuntimeError(f"{type(self).__name__}.start called twice; create a new robot per run")
+        self._running = True
+        self._thread = threading.Thread(target=self._loop, args=(origin + period_s / 2, period_s), name="arli-robot",
+                                        daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Stop the stepping thread."""
+        self._running = False
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+
+    def stats(self) -> dict:
+        """robot/ metrics of the run."""
+        s = np.asarray(self.step_ms) if self.step_ms else np.zeros(1)
+        return {"robot/steps": self.steps_total, "robot/stale_steps": self.stale_steps,
+                "robot/dropped_commands": self.dropped_commands, "robot/overruns": self.overruns,
+                "robot/step_ms_p50": float(np.percentile(s, 50)), "robot/step_ms_p99": float(np.percentile(s, 99))}
+
+
+class SimulatedRobot(ClockedRobot):
+    """An arli env stepped in real time by a background thread (module docstring)."""
+
+    def __init__(self, env: Env, seed: int = 0):
+        super().__init__(env.obs_dim, env.action_dim)
+        self.env = env
+        self._step_fn, self._reset_fn, self._hold_fn = env_programs(env)
+        self._rng = jax.random.PRNGKey(seed)
+        self._episodes = 0
         self.reset()
         self.warmup()
 
@@ -113,34 +195,12 @@ class SimulatedRobot:
             self._command, self._fresh = None, False
             return self._obs
 
-    def observe(self) -> Observation:
-        """The latest observation (thread-safe)."""
-        with self._lock:
-            return self._obs
-
-    def act(self, action: np.ndarray) -> None:
-        """Command for the next step; replaces a command not yet applied (counted)."""
-        a = np.asarray(action, np.float32)
-        assert a.shape == (self.action_dim,), a.shape
-        with self._lock:
-            if self._fresh:
-                self.dropped_commands += 1
-            self._command, self._fresh = a, True
-
-    def hold(self) -> np.ndarray:
-        """The env's hold action in the current state."""
-        with self._lock:
-            return self._hold
-
     def _step_once(self) -> None:
         with self._lock:
             o = self._obs
             if o.done:
                 return
-            a = self._command if self._command is not None else self._hold
-            if not self._fresh:
-                self.stale_steps += 1
-            self._fresh = False
+            a = self._take_command()
             state, step = self._state, o.step
         t0 = time.perf_counter()
         state, obs, r, done, info = self._step_fn(state, a, self._key(step))
@@ -153,41 +213,3 @@ class SimulatedRobot:
             self._hold = np.asarray(self._hold_fn(state), np.float32)
             self._obs = Observation(obs, step + 1, bool(done), bool(info["success"]), bool(info["truncated"]), o.reward + float(r))
             self.steps_total += 1
-
-    def _loop(self, origin: float, period: float) -> None:
-        k = 0
-        while self._running:
-            target = origin + k * period
-            delay = target - time.perf_counter()
-            if delay > 0:
-                time.sleep(delay)
-            elif delay < -period:  # more than a period late: skip the missed steps, do not catch up
-                self.overruns += 1
-                k = int((time.perf_counter() - origin) / period) + 1
-                continue
-            if not self._running:
-                break
-            self._step_once()
-            k += 1
-
-    def start(self, origin: float, period_s: float) -> None:
-        """Step at `origin + period_s / 2 + k period_s`, half a period after each control tick."""
-        if self._thread is not None:
-            raise RuntimeError("SimulatedRobot.start called twice; create a new robot per run")
-        self._running = True
-        self._thread = threading.Thread(target=self._loop, args=(origin + period_s / 2, period_s), name="arli-robot",
-                                        daemon=True)
-        self._thread.start()
-
-    def stop(self) -> None:
-        """Stop the stepping thread."""
-        self._running = False
-        if self._thread is not None:
-            self._thread.join(timeout=5.0)
-
-    def stats(self) -> dict:
-        """robot/ metrics of the run."""
-        s = np.asarray(self.step_ms) if self.step_ms else np.zeros(1)
-        return {"robot/steps": self.steps_total, "robot/stale_steps": self.stale_steps,
-                "robot/dropped_commands": self.dropped_commands, "robot/overruns": self.overruns,
-                "robot/step_ms_p50": float(np.percentile(s, 50)), "robot/step_ms_p99": float(np.percentile(s, 99))}
