@@ -166,6 +166,33 @@ def _eval(a: Eval) -> None:
     print(json.dumps(train.evaluate_run(a.run_dir, a.episodes, reproduce=a.reproduce), indent=2))
 
 
+@dataclasses.dataclass(frozen=True)
+class Analyze:
+    """Replay held-out episodes through every kept checkpoint: how pi_rl's noise distribution moved."""
+
+    run_dir: str
+    """A finetuning run directory trained with --keep-checkpoints."""
+    seed_index: int = 0
+    """Which of the run's seeds."""
+    per_kind: int = 2
+    """Held-out successes and failures to replay (each)."""
+    max_episodes: int = 64
+    """Held-out episodes to roll out at most while looking for them."""
+    out_dir: str | None = None
+    """Where analysis.json and the PNGs go (default <run_dir>/analysis)."""
+
+
+def _analyze(a: Analyze) -> None:
+    from arli import analysis
+
+    r = analysis.analyze(a.run_dir, a.seed_index, a.per_kind, a.max_episodes, a.out_dir)
+    for e in r["episodes"]:
+        print(f"episode {e['episode']} ({'success' if e['success'] else 'failure'}, {e['steps']} inference steps): "
+              f"effective dimensions {e['effective_dimensions']:.1f} of {r['latent_dimensions']}, "
+              f"top-3 share {100 * e['top3_share']:.1f}%")
+    print(f"wrote {a.out_dir or Path(a.run_dir) / 'analysis'}")
+
+
 def _plot(a: Plot) -> None:
     from arli.experiments import plots
 
@@ -268,6 +295,7 @@ COMMANDS = {
     "compare": (Compare, None),
     "eval": (Eval, _eval),
     "plot": (Plot, _plot),
+    "analyze": (Analyze, _analyze),
     "serve": (Serve, serve),
     "robot": (RobotArgs, robot),
     "online": (Online, online),

@@ -60,6 +60,9 @@ class FinetuneConfig:
     """Also evaluate pi_rl sampling its noise (`eval/success_sampled`). On a deterministic level the
     mean-noise evaluation is one trajectory per seed (success 0 or 1); the sampled one is not.
     Doubles the evaluation cost."""
+    keep_checkpoints: bool = False
+    """Also keep pi_rl's actor after every evaluation in `checkpoints/<iteration>.msgpack`, which
+    `arli analyze` replays (a few hundred kB each)."""
     buffer_capacity: int = 1_000_000
     """Replay capacity in latent transitions."""
     seeds: tuple[int, ...] = (0,)

@@ -52,7 +52,7 @@ class TrainState:
 RECENT_EPISODES = 20
 """Ended training episodes kept for the successes-per-hour estimate (the paper's window)."""
 
-RESUMABLE_CHANGES = ("env_steps",)
+RESUMABLE_CHANGES = ("env_steps", "keep_checkpoints")
 """Config fields a resumed run may change (extending its budget); everything else must match."""
 
 
@@ -271,6 +271,11 @@ class _Run:
         data = jax.tree_util.tree_map(lambda x: x[:, :rows], part.buffer.data)
         meta = {"iteration": iteration, "base_policy_sha256": digest, "buffer_rows": rows}
         checkpoint.save(self.ckpt, part.replace(buffer=part.buffer.replace(data=data)), meta, config=self.cfg)
+        if self.cfg.keep_checkpoints:
+            from arli.analysis import kept_checkpoint_path
+
+            checkpoint.save(kept_checkpoint_path(self.dir, iteration), part.agent.actor,
+                            {"iteration": iteration, "env_steps": np.asarray(part.env_steps).tolist()}, config=self.cfg)
 
     def load(self, template: TrainState) -> tuple[TrainState, dict]:
         """Inverse of `save` into this run's rows of `template`."""
