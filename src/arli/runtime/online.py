@@ -63,7 +63,8 @@ class OnlineConfig:
     """A flow policy file (default: the one shipped for --env)."""
     backbone_latency_ms: float = 0.0
     """Added to every encode: emulates a VLA backbone (80 ms at 50 Hz is d = 4)."""
-    method: Literal["sync", "dsrl", "dsrl_rtc", "arli_actions", "arli_state", "arli", "arli_rtc"] = "arli"
+    method: Literal["sync", "dsrl", "dsrl_rtc", "arli_actions", "arli_actions_rtc", "arli_state", "arli_state_rtc", "arli",
+                    "arli_rtc"] = "arli"
     """How pi_rl acts (arli.methods): sync DSRL, async DSRL (+RTC), ARLI and its ablations."""
     rl_obs: Literal["all", "varying"] = "all"
     """Observation features pi_rl and the critic see: all, or only those that vary over the base
