@@ -118,9 +118,12 @@ def read_meta(path: str | Path) -> dict:
         return {}  # `load` reports what is wrong with the file
 
 
-def load(path: str | Path, template: Any, config: Any = None, may_differ: tuple[str, ...] = ()) -> tuple[Any, dict]:
+def load(path: str | Path, template: Any, config: Any = None, may_differ: tuple[str, ...] = (),
+         from_meta: bool = False) -> tuple[Any, dict]:
     """Restore a pytree saved by `save` into the structure of `template`; checks shapes and config
-    (top-level config fields named in `may_differ`, such as a longer budget, may change)."""
+    (top-level config fields named in `may_differ`, such as a longer budget, may change).
+    With `from_meta`, `template` is a function of the checkpoint's metadata that returns it (the file
+    is read once)."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no checkpoint at {path}")
@@ -140,10 +143,13 @@ def load(path: str | Path, template: Any, config: Any = None, may_differ: tuple[
         if saved != now:
             diff = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k) and k not in may_differ)
             if diff:
-                    raise ValueError(
+                raise ValueError(
                     f"checkpoint {path} was written with a different config (fields differ: {', '.join(diff)}); "
                     "resume with the same preset and overrides, or start a new run directory"
                 )
+    meta = json.loads(payload["meta"])
+    if from_meta:
+        template = template(meta)
     leaves_t, treedef = jax.tree_util.tree_flatten(template)
     saved_leaves = payload["leaves"]
     if len(saved_leaves) != len(leaves_t):
@@ -154,4 +160,4 @@ def load(path: str | Path, template: Any, config: Any = None, may_differ: tuple[
         if np.shape(x) != np.shape(t):
             raise ValueError(f"checkpoint {path}: array {i} has shape {np.shape(x)}, expected {np.shape(t)}")
         leaves.append(jax.numpy.asarray(x, dtype=np.asarray(t).dtype))
-    return jax.tree_util.tree_unflatten(treedef, leaves), json.loads(payload["meta"])
+    return jax.tree_util.tree_unflatten(treedef, leaves), meta

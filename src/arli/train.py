@@ -280,9 +280,13 @@ class _Run:
     def load(self, template: TrainState) -> tuple[TrainState, dict]:
         """Inverse of `save` into this run's rows of `template`."""
         full = self.take(template)
-        rows = checkpoint.read_meta(self.ckpt).get("buffer_rows", full.buffer.capacity)
-        trimmed = full.replace(buffer=full.buffer.replace(data=jax.tree_util.tree_map(lambda x: x[:, :rows], full.buffer.data)))
-        part, meta = checkpoint.load(self.ckpt, trimmed, config=self.cfg, may_differ=RESUMABLE_CHANGES)
+
+        def trimmed(meta):
+            rows = meta.get("buffer_rows", full.buffer.capacity)
+            return full.replace(buffer=full.buffer.replace(data=jax.tree_util.tree_map(lambda x: x[:, :rows], full.buffer.data)))
+
+        part, meta = checkpoint.load(self.ckpt, trimmed, config=self.cfg, may_differ=RESUMABLE_CHANGES, from_meta=True)
+        rows = meta.get("buffer_rows", full.buffer.capacity)
         data = jax.tree_util.tree_map(lambda z, x: z.at[:, :rows].set(x), full.buffer.data, part.buffer.data)
         return part.replace(buffer=part.buffer.replace(data=data)), meta
 

@@ -420,7 +420,7 @@ def run(robot: Robot, backend: BasePolicy, spec: sim.RolloutSpec, config: Realti
     first episode starts (an online actor subclasses `Runtime` and starts its learner there)."""
     backend.warmup(spec.rtc.beta if spec.rtc is not None else None)
     obs0 = robot.observe().obs
-    switch = sys.getswitchinterval()
+    switch, threshold = sys.getswitchinterval(), gc.get_threshold()
     sys.setswitchinterval(config.switch_interval_ms / 1000.0)
     P = config.period_s
     origin = time.perf_counter() + 0.05
@@ -445,10 +445,12 @@ def run(robot: Robot, backend: BasePolicy, spec: sim.RolloutSpec, config: Realti
         engine.start_episode(robot.hold())
         gc.collect()
         gc.freeze()  # what exists now (compiled programs, params) is never scanned again: shorter collector pauses
+        gc.set_threshold(threshold[0], threshold[1], 2**30)  # no full collection (100s of ms) while the robot runs
         g = max(g, math.ceil((time.perf_counter() + 0.01 - origin) / P))
         before = robot.stats() if hasattr(robot, "stats") else {}
         out = rt.run(origin, g, int(round(config.duration_s * config.rate_hz)))
     finally:
+        gc.set_threshold(*threshold)
         gc.unfreeze()
         robot.stop()
         sys.setswitchinterval(switch)
