@@ -50,7 +50,8 @@ def online_report(a: argparse.Namespace) -> dict:
     shutil.rmtree(run_dir, ignore_errors=True)
     s = online.run_online(cfg, run_dir)
     rate, trained = learner_rate(run_dir)
-    return {**s["runtime"], "duration_s": a.duration_s, "learner_updates_per_s": rate, "learner_training_s": trained,
+    session = checkpoint.read_jsonl(run_dir / "actor" / "sessions.jsonl")[-1]
+    return {**s["runtime"], "calibration": session.get("calibration"), "duration_s": a.duration_s, "learner_updates_per_s": rate, "learner_training_s": trained,
             "learner_gradient_steps": s["learner"].get("gradient_steps"), "method": a.method, "preset": a.online_preset,
             "run_dir": str(run_dir)}
 

@@ -255,3 +255,39 @@ def test_load_corrupted_or_foreign_or_mismatched(tmp_path):
     path.write_bytes(flax.serialization.msgpack_serialize(payload))
     with pytest.raises(ValueError, match="version"):
         flow.load_policy(path)
+
+
+def _pixel_data(n, seed=0, side=12):
+    """A bright 2x2 square at a random place in a side x side grayscale image, plus 2 proprio
+    features; the chunk's actions are the square's (row, col) in [0, 1] plus the proprio ones."""
+    rng = np.random.default_rng(seed)
+    rc = rng.integers(0, side - 1, size=(n, 2))
+    img = np.zeros((n, side, side, 1), np.float32)
+    for k, (r, c) in enumerate(rc):
+        img[k, r:r + 2, c:c + 2, 0] = 1.0
+    prop = rng.uniform(-1, 1, size=(n, 2)).astype(np.float32)
+    obs = np.concatenate([img.reshape(n, -1), prop], axis=1)
+    target = np.concatenate([rc / (side - 2), prop], axis=1).astype(np.float32)[:, None, :2] * np.ones((1, 4, 1))
+    return obs, target.astype(np.float32)
+
+
+def test_image_backbone_reads_pixels_learns_and_round_trips(tmp_path):
+    """The CNN backbone: where the square is comes only from the pixels, so predicting it beats the
+    best constant by far; the file keeps the image config and the parameters bit for bit."""
+    side = 12
+    cfg = flow.FlowPolicyConfig(obs_dim=side * side + 2, action_dim=2, H=4, hidden=64, depth=2, context_dim=32,
+                                image_shape=(side, side, 1), cnn_filters=8, cnn_layers=2, cnn_features=32)
+    obs, chunks = _pixel_data(2048)
+    pol, hist = flow.train_bc(cfg, obs, chunks, seed=0, epochs=25, lr=3e-3, progress=False)
+    ot, ct = _pixel_data(256, seed=1)
+    ws = jnp.zeros((256, 4, 2))
+    f = jax.jit(jax.vmap(flow.sample, in_axes=(None, 0, 0)))
+    err = float(jnp.mean((f(pol, ot, ws) - ct) ** 2))
+    assert err < 0.2 * float(ct.var()), (err, float(ct.var()), hist[::5])
+    path = tmp_path / "pixels.msgpack"
+    flow.save_policy(path, pol)
+    loaded, _ = flow.load_policy(path)
+    assert loaded.config == cfg and loaded.config.image_shape == (side, side, 1)
+    np.testing.assert_array_equal(f(loaded, ot, ws), f(pol, ot, ws))
+    with pytest.raises(ValueError, match="image_shape"):
+        flow.FlowPolicyConfig(obs_dim=10, action_dim=2, image_shape=(4, 4, 1))

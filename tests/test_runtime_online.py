@@ -294,7 +294,10 @@ def test_arli_online_end_to_end_records_episodes_trains_syncs_and_resumes(tmp_pa
         cli.main(["online", "--run-dir", str(run), "--resume", "debug-toy", "--e", "3"])
     assert "e differ" in capsys.readouterr().err
 
-    cli.main(["online", "--run-dir", str(run), "--resume", "debug-toy", "--duration-s", "2"])
+    cpus = sorted(os.sched_getaffinity(0))
+    split = ["--split-cores"] if len(cpus) >= 2 else []
+    cli.main(["online", "--run-dir", str(run), "--resume", "debug-toy", "--duration-s", "2", *split])
+    assert sorted(os.sched_getaffinity(0)) == cpus, "the actor's cores are restored after the session"
     eps2 = _episodes(run)
     s2 = json.loads((run / "summary.json").read_text())
     assert [e.index for e in eps2] == list(range(len(eps2))) and len(eps2) > len(eps)
@@ -302,6 +305,8 @@ def test_arli_online_end_to_end_records_episodes_trains_syncs_and_resumes(tmp_pa
     sessions = [json.loads(x) for x in (run / "actor" / "sessions.jsonl").read_text().splitlines()]
     assert sessions[1]["learner_at_start"]["episodes"] == len(eps), "the resumed learner starts from every episode"
     assert sessions[1]["learner_at_start"]["phase"] == "online" and eps2[len(eps)].arrays["param_version"][0] > 0
+    if split:  # the learner ran on the cores the actor left it
+        assert sessions[1]["learner_at_start"]["cores"] == cpus[1:], sessions[1]["learner_at_start"]
 
 
 @pytest.mark.slow

@@ -215,8 +215,9 @@ DEMO_TASKS = {
     # The paper's central comparison, without RTC: naive asynchronous DSRL on the stale s_{t-d}
     # against ARLI's full state, from the shipped swimmer policy, whose naive asynchronous execution
     # keeps some success at d = 4. cpu_kinetix runs the env with RTC's action noise 0.1, so success
-    # is a rate per seed; on a CPU the two methods train in two processes, one core each.
-    "kinetix": DemoTask("cpu_kinetix", ("dsrl", "arli"), 6_000, 1_500),
+    # is a rate per seed; on a CPU the two methods train in two processes, one core each. The
+    # evaluations use pi_rl's mean noise only (the preset's sampled-noise evaluation would double them).
+    "kinetix": DemoTask("cpu_kinetix", ("dsrl", "arli"), 6_000, 1_500, ("--no-eval-sampled",)),
     "toy": DemoTask("cpu_toy", ("dsrl", "arli"), 20_000, 4_000),
 }
 

@@ -22,7 +22,7 @@ import optax
 from flax import nnx
 
 from arli.checkpoint import atomic_write_bytes
-from arli.nn import MLP
+from arli.nn import MLP, ConvEncoder
 from arli.policies import rtc
 
 FORMAT = "arli-flow-policy"
@@ -57,9 +57,25 @@ class FlowPolicyConfig:
     """Number of Euler steps `K` of the sampler (5 Kinetix, 10 Aloha/real)."""
     activation: str = "gelu"
     """Hidden activation, one of gelu, relu, silu, tanh."""
+    image_shape: tuple[int, int, int] | None = None
+    """(H, W, C) if the observation starts with an image: its first H*W*C entries are the image in
+    [0, 1] (row-major, channels last), read by a CNN backbone (`arli.nn.ConvEncoder`) whose
+    features join the rest of the observation (proprioception) before the backbone MLP."""
+    cnn_filters: int = 32
+    """Channels of each convolution of the image backbone."""
+    cnn_layers: int = 4
+    """3x3 convolutions of the image backbone."""
+    cnn_features: int = 64
+    """Size of the image backbone's feature vector."""
 
     def __post_init__(self):
-        for name in ("obs_dim", "action_dim", "H", "hidden", "depth", "context_dim", "num_steps"):
+        if self.image_shape is not None:
+            object.__setattr__(self, "image_shape", tuple(int(x) for x in self.image_shape))
+            if len(self.image_shape) != 3 or int(np.prod(self.image_shape)) > self.obs_dim:
+                raise ValueError(f"FlowPolicyConfig.image_shape={self.image_shape}: give (H, W, C) with H*W*C <= "
+                                 f"obs_dim={self.obs_dim}.")
+        for name in ("obs_dim", "action_dim", "H", "hidden", "depth", "context_dim", "num_steps", "cnn_filters", "cnn_layers",
+                     "cnn_features"):
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"FlowPolicyConfig.{name}={v!r}: set it to a positive int.")
@@ -70,8 +86,11 @@ class FlowPolicyConfig:
             )
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready dict of all fields."""
-        return dataclasses.asdict(self)
+        """JSON-ready dict of all fields (msgpack-ready too: the image shape as a list)."""
+        d = dataclasses.asdict(self)
+        if d["image_shape"] is not None:
+            d["image_shape"] = list(d["image_shape"])
+        return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> FlowPolicyConfig:
@@ -98,7 +117,10 @@ class FlowPolicy(nnx.Module):
     def __init__(self, config: FlowPolicyConfig, *, rngs: nnx.Rngs):
         c, act = config, ACTIVATIONS[config.activation]
         self.config = c
-        self.backbone = MLP(c.obs_dim, c.hidden, c.depth, c.context_dim, rngs=rngs, activation=act)
+        self.cnn = None if c.image_shape is None else ConvEncoder(
+            c.image_shape, c.cnn_features, rngs=rngs, filters=c.cnn_filters, layers=c.cnn_layers)
+        in_dim = c.obs_dim if c.image_shape is None else c.cnn_features + c.obs_dim - int(np.prod(c.image_shape))
+        self.backbone = MLP(in_dim, c.hidden, c.depth, c.context_dim, rngs=rngs, activation=act)
         self.expert = MLP(
             c.context_dim + c.H * c.action_dim + TIME_DIM, c.hidden, c.depth, c.H * c.action_dim,
             rngs=rngs, activation=act,
@@ -106,6 +128,10 @@ class FlowPolicy(nnx.Module):
 
     def encode(self, obs: jax.Array) -> jax.Array:
         """Backbone: obs `[..., obs_dim]` -> context `[..., context_dim]`."""
+        if self.cnn is not None:
+            n = int(np.prod(self.config.image_shape))
+            image = obs[..., :n].reshape(obs.shape[:-1] + self.config.image_shape)
+            obs = jnp.concatenate([self.cnn(image), obs[..., n:]], axis=-1)
         return self.backbone(obs)
 
     def velocity(self, context: jax.Array, x: jax.Array, tau: jax.Array | float) -> jax.Array:

@@ -295,7 +295,7 @@ class Learner:
         return {"session": self.session, "version": p.version, "params": actor_leaves(self.agent) if online else None,
                 "phase": due(self.cfg, p)[0], "gradient_steps": p.gradient_steps, "transitions": p.transitions,
                 "episodes": len(p.episodes), "restored_episodes": len((self.restored or {}).get("progress", {}).get("episodes", [])),
-                "pid": os.getpid()}
+                "pid": os.getpid(), "cores": sorted(os.sched_getaffinity(0))}
 
     def log(self, phase: str) -> None:
         """Append one row to learner/metrics.jsonl."""

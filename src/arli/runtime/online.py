@@ -286,8 +286,8 @@ class OnlineRuntime(realtime.Runtime):
         """Act with a publication's parameters if they are newer than those in use (True)."""
         if msg is None:
             return False
-        self.learner_status = {k: msg[k] for k in ("session", "version", "phase", "gradient_steps", "transitions",
-                                                   "episodes", "pid")}
+        self.learner_status = {k: msg.get(k) for k in ("session", "version", "phase", "gradient_steps", "transitions",
+                                                       "episodes", "pid", "cores")}
         if msg["params"] is None:
             return False
         key = (msg["session"], msg["version"])
