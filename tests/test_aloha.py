@@ -235,3 +235,36 @@ def test_dataset_round_trip(env, plan, tmp_path):
     assert tasks.loc[D.TASK, "task_index"] == 0  # LeRobot looks tasks up by string index
     with pytest.raises(FileExistsError):
         D.write_dataset(root, records)
+
+
+def test_step_clock_drives_aloha_with_an_image_policy_rendering_only_what_it_reads(env):
+    """The host engine's step clock on the MuJoCo env (not jitted) with an image flow policy: every
+    tick plays a committed action, and the renderer runs once per observation a policy reads (the
+    backbone's s_{t-d} and pi_rl's s_{t-d_rl}), never for the other steps."""
+    import jax
+    from flax import nnx
+
+    from arli.config import Timing
+    from arli.policies import flow
+    from arli.rollout import simulate as sim
+    from arli.runtime.engine import Engine, StepClock
+    from arli.runtime.protocol import FlowBackend
+
+    cfg = flow.FlowPolicyConfig(obs_dim=env.view_dim, action_dim=env.action_dim, H=8, hidden=32, depth=1, context_dim=16,
+                                image_shape=env.image_shape, cnn_filters=4, cnn_layers=2, cnn_features=16)
+    v = env.view(env.reset_seed(0)[1])
+    assert v.shape == (env.view_dim,) and 0.0 <= v[:-14].min() and v[:-14].max() <= 1.0 and v[:-14].max() > 0
+    renders = []
+    render = env.render
+    env.render = lambda obs: renders.append(1) or render(obs)
+    try:
+        spec = sim.RolloutSpec(timing=Timing(H=8, e=4, d=2, d_rl=1), rtc=sim.RTCConfig())
+        clock = StepClock(env, Engine(spec, FlowBackend(flow.FlowPolicy(cfg, rngs=nnx.Rngs(0)))), jax.random.PRNGKey(0))
+        outs = [clock.cycle(jax.random.PRNGKey(i)) for i in range(6)]
+    finally:
+        del env.render
+    played = [p for o in outs for p in o.executed]
+    assert clock.t == len(played) >= 24 and all(p.how == "committed" for p in played)
+    assert len(renders) == len(clock.views) <= 2 * 7 + 1 < clock.t, (len(renders), clock.t)
+    assert all(o.transition is not None and o.transition["obs"].shape == (2 * env.view_dim + 2 * env.action_dim,)
+               for o in outs)

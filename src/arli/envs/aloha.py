@@ -289,6 +289,16 @@ class AlohaEnv:
         mujoco.mj_camlight(self.model, rd)
         return self._draw(rd)
 
+    @property
+    def view_dim(self) -> int:
+        """Size of `view`'s vector: the image's pixels, then the joint state."""
+        return int(np.prod(self.image_shape)) + STATE_DIM
+
+    def view(self, obs: AlohaObs) -> np.ndarray:
+        """What arli's image policies and pi_rl read: the `top` image in [0, 1] (row-major, channels
+        last; `FlowPolicyConfig.image_shape`), then the `[14]` joint state, as one float32 vector."""
+        return np.concatenate([self.render(obs).reshape(-1).astype(np.float32) / 255.0, obs.state]).astype(np.float32)
+
     def observe(self, obs: AlohaObs) -> dict[str, np.ndarray]:
         """What an image policy consumes: `{"image": [S, S, 3] uint8, "state": [14] float32}`."""
         return {"image": self.render(obs), "state": obs.state}

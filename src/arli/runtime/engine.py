@@ -262,7 +262,10 @@ class CycleOut:
 
 @functools.lru_cache(maxsize=16)
 def env_programs(env: Env) -> tuple[Callable, Callable, Callable]:
-    """Jitted (step, reset, hold_action) of an env, compiled once per env (envs are hashable)."""
+    """Jitted (step, reset, hold_action) of an env, compiled once per env (envs are hashable); a
+    host env (`env.host`, e.g. MuJoCo) keeps its own methods."""
+    if getattr(env, "host", False):
+        return env.step, env.reset, env.hold_action
     return jax.jit(env.step), jax.jit(env.reset), jax.jit(env.hold_action)
 
 
@@ -273,21 +276,32 @@ class StepClock:
     def __init__(self, env: Env, engine: Engine, key: jax.Array):
         self.env, self.engine, self.T = env, engine, engine.timing
         self._step, self._reset, self._hold = env_programs(env)
+        self._view = getattr(env, "view", None)
         self._new_episode(key)
 
     def _new_episode(self, key: jax.Array) -> None:
         self.state, obs = self._reset(key)
         self.t, self.j = 0, 0  # episode step; next decision
         self.obs: dict[int, Any] = {0: obs}  # s_t of the steps observed so far
+        self.views: dict[int, Any] = {}  # what the policies saw of them (a host env renders only these)
         self.contexts: dict[int, Any] = {}
         self.engine.start_episode(np.asarray(self._hold(self.state)))
+
+    def seen(self, t: int) -> Any:
+        """The policies' input for step t's observation: the observation itself, or for an env with
+        `view(obs)` (an image env that renders on demand) that vector, made once."""
+        if self._view is None:
+            return self.obs[t]
+        if t not in self.views:
+            self.views[t] = self._view(self.obs[t])
+        return self.views[t]
 
     def _tick(self, key: jax.Array) -> tuple[Played, dict]:
         """Encode if the schedule says the backbone starts now, then execute tick t."""
         T, t = self.T, self.t
         nxt = len(self.contexts)
         if schedule.backbone_obs_step(T, nxt) == t:
-            self.contexts[nxt] = self.engine.encode(self.obs[t])
+            self.contexts[nxt] = self.engine.encode(self.seen(t))
         played = self.engine.action(t, np.asarray(self._hold(self.state)))
         assert played.how == "committed", f"step clock: step {t} has nothing committed ({played.source})"
         self.state, obs, r, done, info = self._step(self.state, jnp.asarray(played.action), key)
@@ -295,10 +309,12 @@ class StepClock:
         self.obs[self.t] = obs
         return played, dict(reward=r, done=bool(done), success=bool(info["success"]), truncated=bool(info["truncated"]))
 
-    def _s_rl(self, j: int, obs_rl: Any, hold: np.ndarray) -> jax.Array:
+    def _s_rl(self, j: int, hold: np.ndarray) -> jax.Array:
+        """Chunk j's RL state at the episode's current step (s_{t-d} is the last one seen if the
+        episode ended before chunk j's backbone step)."""
         b = schedule.backbone_obs_step(self.T, j)
         inter, _ = self.engine.prepare(j, hold)
-        return self.engine.rl_state(self.obs.get(b, obs_rl), inter, obs_rl)
+        return self.engine.rl_state(self.seen(b if b in self.obs else self.t), inter, self.seen(self.t))
 
     def cycle(self, key: jax.Array) -> CycleOut:
         """One decision cycle (with the prologue first at an episode start)."""
@@ -316,11 +332,11 @@ class StepClock:
                 return CycleOut(None, executed, True, out["success"])
         j = self.j
         if schedule.backbone_obs_step(T, j) == self.t and j not in self.contexts:
-            self.contexts[j] = eng.encode(self.obs[self.t])
+            self.contexts[j] = eng.encode(self.seen(self.t))
         assert schedule.rl_obs_step(T, j) == self.t, (j, self.t)
         hold = np.asarray(self._hold(self.state))
         inter, guidance = eng.prepare(j, hold)
-        s_rl = eng.rl_state(self.obs[schedule.backbone_obs_step(T, j)], inter, self.obs[self.t])
+        s_rl = eng.rl_state(self.seen(schedule.backbone_obs_step(T, j)), inter, self.seen(self.t))
         w = eng.choose_w(s_rl, k_w)
         eng.commit(j, eng.denoise(self.contexts[j], w, guidance), hold)
         self.j += 1
@@ -336,8 +352,7 @@ class StepClock:
             if out["done"]:
                 ended = True
                 break
-        obs_end = self.obs[self.t]
-        s_rl_next = self._s_rl(j + 1, obs_end, hold)  # frozen final observation where the episode ended
+        s_rl_next = self._s_rl(j + 1, hold)  # frozen final observation where the episode ended
         discount = np.float32(self.spec_gamma ** steps)
         reward, mask = latent_reward(eng.spec, discount, success, ended, truncated,
                                      np.sum(np.asarray(rewards, np.float32), dtype=np.float32))
