@@ -33,6 +33,7 @@ import numpy as np
 from arli import checkpoint, presets
 from arli.agents import sac
 from arli.config import ConfigError
+from arli.experiments import compare
 
 CHECKPOINT_DIR = "checkpoints"
 
@@ -114,7 +115,7 @@ def held_out_episodes(env, spec, policy, agent: sac.SACAgent, seed: int, per_kin
 
 
 def analyze(run_dir: str | Path, seed_index: int = 0, per_kind: int = 2, max_episodes: int = 64,
-            out_dir: str | Path | None = None) -> dict:
+            out_dir: str | Path | None = None, command: str | None = None) -> dict:
     """The analysis of one seed of a run (module docstring); writes `analysis.json` and one PNG per
     episode to `out_dir` (default `<run_dir>/analysis`)."""
     from arli import train
@@ -146,7 +147,8 @@ def analyze(run_dir: str | Path, seed_index: int = 0, per_kind: int = 2, max_epi
     result = {
         "run_dir": str(run_dir), "method": cfg.method, "env": cfg.env, "seed": cfg.seeds[seed_index],
         "rl_state": spec.rl_state, "latent_dimensions": spec.w_dim(env.action_dim),
-        "checkpoint_iterations": iterations, "checkpoint_env_steps": env_steps,
+        "checkpoint_iterations": iterations, "checkpoint_env_steps": env_steps, "command": command,
+        "machine": compare.machine(),
         "episodes": [{"episode": e["episode"], "success": e["success"], **episode_dynamics(conf, actors, e["states"])}
                      for e in eps],
     }

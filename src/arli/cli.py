@@ -185,7 +185,8 @@ class Analyze:
 def _analyze(a: Analyze) -> None:
     from arli import analysis
 
-    r = analysis.analyze(a.run_dir, a.seed_index, a.per_kind, a.max_episodes, a.out_dir)
+    r = analysis.analyze(a.run_dir, a.seed_index, a.per_kind, a.max_episodes, a.out_dir,
+                         command="arli " + " ".join(sys.argv[1:]))
     for e in r["episodes"]:
         print(f"episode {e['episode']} ({'success' if e['success'] else 'failure'}, {e['steps']} inference steps): "
               f"effective dimensions {e['effective_dimensions']:.1f} of {r['latent_dimensions']}, "
