@@ -57,6 +57,11 @@ class Eval:
     reproduce: bool = False
     """Re-run the run's own last evaluation (its keys and episode count, `--episodes` ignored) from
     the checkpoint: the numbers must equal the last row of metrics.jsonl."""
+    video: str | None = None
+    """Also write a GIF of evaluation episodes of the trained pi_rl here (and of the base policy
+    beside it, `<name>_base.gif`), played by the host engine under the run's latency."""
+    video_episodes: int = 2
+    """Episodes in each video."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -164,6 +169,10 @@ def _eval(a: Eval) -> None:
     from arli import train
 
     print(json.dumps(train.evaluate_run(a.run_dir, a.episodes, reproduce=a.reproduce), indent=2))
+    if a.video:
+        from arli import video
+
+        print(json.dumps(video.run_videos(a.run_dir, a.video, a.video_episodes), indent=2))
 
 
 @dataclasses.dataclass(frozen=True)

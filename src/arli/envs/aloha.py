@@ -289,6 +289,10 @@ class AlohaEnv:
         mujoco.mj_camlight(self.model, rd)
         return self._draw(rd)
 
+    def frame(self, state: AlohaState) -> np.ndarray:
+        """The `top` camera image of a state (for videos)."""
+        return self.render(state)
+
     @property
     def view_dim(self) -> int:
         """Size of `view`'s vector: the image's pixels, then the joint state."""

@@ -44,6 +44,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 KinetixState = Any  # kinetix.environment.env_state.EnvState (a flax struct pytree)
 
@@ -215,6 +216,22 @@ class KinetixEnv:
         """Motors and thrusters off (zero torque / thrust)."""
         del state
         return jnp.zeros((self.action_dim,), jnp.float32)
+
+    def frame(self, state: KinetixState) -> np.ndarray:
+        """The scene as an RGB image `[250, 250, 3]` uint8 (Kinetix's pixel renderer, half its
+        screen resolution; for videos)."""
+        return np.asarray(_renderer(resolve_level(self.config.level), self.config.max_steps)(state))
+
+
+@functools.lru_cache(maxsize=8)
+def _renderer(path: str, max_steps: int):
+    """A level's jitted pixel renderer, upright, as uint8."""
+    import kinetix.environment.env  # noqa: F401  (the renderer module needs the env module loaded first)
+    from kinetix.render.renderer_pixels import make_render_pixels
+
+    env, params, *_ = _load(path, max_steps)
+    render = make_render_pixels(params, env.static_env_params.replace(downscale=2))
+    return jax.jit(lambda state: jnp.clip(render(state), 0, 255).astype(jnp.uint8).transpose(1, 0, 2)[::-1])
 
 
 def make_kinetix(config: KinetixConfig = KinetixConfig()) -> KinetixEnv:

@@ -273,10 +273,12 @@ class StepClock:
     """The engine against an arli `Env`, one tick per env step (module docstring). Each `cycle(key)`
     runs from one decision to the next with the simulator's key protocol."""
 
-    def __init__(self, env: Env, engine: Engine, key: jax.Array):
+    def __init__(self, env: Env, engine: Engine, key: jax.Array, on_step: Callable[[Any], None] | None = None):
         self.env, self.engine, self.T = env, engine, engine.timing
         self._step, self._reset, self._hold = env_programs(env)
         self._view = getattr(env, "view", None)
+        self.on_step = on_step
+        """Called with the env state after the reset and after every step (e.g. to draw a video)."""
         self._new_episode(key)
 
     def _new_episode(self, key: jax.Array) -> None:
@@ -286,6 +288,8 @@ class StepClock:
         self.views: dict[int, Any] = {}  # what the policies saw of them (a host env renders only these)
         self.contexts: dict[int, Any] = {}
         self.engine.start_episode(np.asarray(self._hold(self.state)))
+        if self.on_step is not None:
+            self.on_step(self.state)
 
     def seen(self, t: int) -> Any:
         """The policies' input for step t's observation: the observation itself, or for an env with
@@ -307,6 +311,8 @@ class StepClock:
         self.state, obs, r, done, info = self._step(self.state, jnp.asarray(played.action), key)
         self.t += 1
         self.obs[self.t] = obs
+        if self.on_step is not None:
+            self.on_step(self.state)
         return played, dict(reward=r, done=bool(done), success=bool(info["success"]), truncated=bool(info["truncated"]))
 
     def _s_rl(self, j: int, hold: np.ndarray) -> jax.Array:

@@ -1,0 +1,71 @@
+"""Videos of evaluation episodes (`arli eval --video`): the host engine's step clock plays a policy
+under the run's latency schedule, the env draws each state (`env.frame`: Kinetix's pixel renderer,
+Aloha's `top` camera), and the frames go to an animated GIF (Pillow; no video codec needed)."""
+
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from arli.config import ConfigError
+
+
+def record(env, spec, policy, agent, act_mode: str, key: jax.Array, episodes: int) -> tuple[list[list[np.ndarray]], list[bool]]:
+    """Frames of `episodes` episodes (from the reset on) and whether each succeeded."""
+    from arli.runtime.engine import Engine, StepClock
+    from arli.runtime.protocol import FlowBackend
+
+    if not hasattr(env, "frame"):
+        raise ConfigError(f"{type(env).__name__} cannot draw its states (no `frame`); videos need Kinetix or Aloha")
+    frames: list[list[np.ndarray]] = [[]]
+    clock = StepClock(env, Engine(spec, FlowBackend(policy), agent, act_mode), jax.random.fold_in(key, 0),
+                      on_step=lambda state: frames[-1].append(np.asarray(env.frame(state))))
+    successes, i = [], 0
+    while len(successes) < episodes:
+        out = clock.cycle(jax.random.fold_in(key, i + 1))
+        i += 1
+        if out.episode_over:
+            successes.append(bool(out.success))
+            frames[-1], first = frames[-1][:-1], frames[-1][-1:]  # the reset's frame opens the next episode
+            frames.append(first)
+    return frames[:episodes], successes
+
+
+def write_gif(episodes: list[list[np.ndarray]], path: str | Path, fps: float = 25.0, every: int = 2) -> Path:
+    """Every `every`-th frame of the episodes, one after another, as a looping GIF at `fps`."""
+    from PIL import Image
+
+    from arli.checkpoint import atomic_write_bytes
+
+    frames = [Image.fromarray(f) for ep in episodes for f in ep[::every]]
+    if not frames:
+        raise ValueError("no frames to write")
+    buf = io.BytesIO()
+    frames[0].save(buf, format="GIF", save_all=True, append_images=frames[1:], duration=int(1000 / fps), loop=0,
+                   optimize=True)
+    atomic_write_bytes(path, buf.getvalue())
+    return Path(path)
+
+
+def run_videos(run_dir: str | Path, out: str | Path, episodes: int = 2, seed_index: int = 0) -> dict:
+    """GIFs of a finetuning run's trained pi_rl (mean noise) at `out` and of its base policy (the
+    noise the run starts from) beside it (`<stem>_base.gif`), on the same episodes' keys."""
+    from arli import presets, train
+
+    run_dir, out = Path(run_dir), Path(out)
+    cfg = presets.config_from_dict(json.loads((run_dir / "config.json").read_text())["config"])
+    env, spec, policy, seeds, _ = train.setup_batch([cfg])
+    template = jax.vmap(lambda s: train.init_state(cfg, env, spec, s))(seeds)
+    ts, _ = train.load_run_state(run_dir, cfg, template)
+    agent = jax.tree_util.tree_map(lambda x: x[seed_index], ts.agent)
+    key = jax.random.fold_in(jax.random.PRNGKey(cfg.seeds[seed_index]), 0x51DE0)
+    result = {}
+    for name, mode, path in (("pi_rl", "mean", out), ("base", train.start_mode(spec), out.with_name(f"{out.stem}_base{out.suffix}"))):
+        frames, successes = record(env, spec, policy, agent, mode, key, episodes)
+        write_gif(frames, path)  # every 2nd frame at 25 fps: real time at the 50 Hz control rate
+        result[name] = {"path": str(path), "successes": successes, "frames": sum(map(len, frames))}
+    return result
