@@ -55,7 +55,7 @@ def method_config(a: argparse.Namespace, method: str, timing: dict | None) -> on
 def curves(run_dir: Path) -> dict:
     """Success per ended episode, its durations, and successes per hour (last 20) after each one
     against the robot time spent so far."""
-    metas = [m for m in map(episodes.read_meta, episodes.list_episodes(run_dir)) if m["finished"]]
+    metas = finished_episodes(run_dir)
     t = np.cumsum([m["duration_s"] for m in metas]).tolist()
     return {
         "success": [int(m["success"]) for m in metas],

@@ -23,14 +23,13 @@ dimensions. The paper reports 22.7-26.7 effective dimensions of 32 and top-three
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from arli import checkpoint, presets
+from arli import checkpoint
 from arli.agents import sac
 from arli.config import ConfigError
 from arli.experiments import compare
@@ -121,9 +120,7 @@ def analyze(run_dir: str | Path, seed_index: int = 0, per_kind: int = 2, max_epi
     from arli import train
 
     run_dir = Path(run_dir)
-    if not (run_dir / "config.json").exists():
-        raise FileNotFoundError(f"{run_dir} has no config.json; is it a finetuning run directory?")
-    cfg = presets.config_from_dict(json.loads((run_dir / "config.json").read_text())["config"])
+    cfg = train.run_config(run_dir)
     paths = kept_checkpoints(run_dir)
     if len(paths) < 2:
         raise ConfigError(f"{run_dir} kept {len(paths)} checkpoint(s); the analysis needs two or more: finetune with "

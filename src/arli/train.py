@@ -480,18 +480,30 @@ def load_run_state(run_dir: str | Path, cfg: presets.FinetuneConfig, template: T
     return _Run(cfg, Path(run_dir), slice(0, len(cfg.seeds))).load(template)
 
 
+def run_config(run_dir: str | Path) -> presets.FinetuneConfig:
+    """The config a finetuning run directory was trained with (its config.json)."""
+    cfg_path = Path(run_dir) / "config.json"
+    if not cfg_path.exists():
+        raise FileNotFoundError(f"{run_dir} has no config.json; is it a finetuning run directory?")
+    return presets.config_from_dict(json.loads(cfg_path.read_text())["config"])
+
+
+def open_run(run_dir: str | Path):
+    """A finetuning run's config, env, rollout spec, base policy, seeds, RTC scales and checkpointed
+    state (all seeds) with its meta."""
+    cfg = run_config(run_dir)
+    env, spec, policy, seeds, rtc_scale = setup_batch([cfg])
+    template = jax.vmap(lambda s: init_state(cfg, env, spec, s))(seeds)
+    ts, meta = load_run_state(run_dir, cfg, template)
+    return cfg, env, spec, policy, seeds, rtc_scale, ts, meta
+
+
 def evaluate_run(run_dir: str | Path, episodes: int, reproduce: bool = False) -> dict:
     """Evaluate a saved run's pi_rl (mean and sampled noise) and its base policy on `episodes` fresh
     episodes per seed. `reproduce`: with the run's own keys and episode count of its last
     evaluation, which then gives exactly the numbers of the last metrics row."""
     run_dir = Path(run_dir)
-    cfg_path = run_dir / "config.json"
-    if not cfg_path.exists():
-        raise FileNotFoundError(f"{run_dir} has no config.json; is it a finetuning run directory?")
-    cfg = presets.config_from_dict(json.loads(cfg_path.read_text())["config"])
-    env, spec, policy, seeds, rtc_scale = setup_batch([cfg])
-    template = jax.vmap(lambda s: init_state(cfg, env, spec, s))(seeds)
-    ts, meta = load_run_state(run_dir, cfg, template)
+    cfg, env, spec, policy, seeds, rtc_scale, ts, meta = open_run(run_dir)
     if reproduce:
         episodes = cfg.eval_episodes
         keys = _eval_keys(seeds, meta["iteration"])

@@ -5,7 +5,6 @@ Aloha's `top` camera), and the frames go to an animated GIF (Pillow; no video co
 from __future__ import annotations
 
 import io
-import json
 from pathlib import Path
 
 import jax
@@ -54,13 +53,10 @@ def write_gif(episodes: list[list[np.ndarray]], path: str | Path, fps: float = 2
 def run_videos(run_dir: str | Path, out: str | Path, episodes: int = 2, seed_index: int = 0) -> dict:
     """GIFs of a finetuning run's trained pi_rl (mean noise) at `out` and of its base policy (the
     noise the run starts from) beside it (`<stem>_base.gif`), on the same episodes' keys."""
-    from arli import presets, train
+    from arli import train
 
-    run_dir, out = Path(run_dir), Path(out)
-    cfg = presets.config_from_dict(json.loads((run_dir / "config.json").read_text())["config"])
-    env, spec, policy, seeds, _ = train.setup_batch([cfg])
-    template = jax.vmap(lambda s: train.init_state(cfg, env, spec, s))(seeds)
-    ts, _ = train.load_run_state(run_dir, cfg, template)
+    out = Path(out)
+    cfg, env, spec, policy, _, _, ts, _ = train.open_run(run_dir)
     agent = jax.tree_util.tree_map(lambda x: x[seed_index], ts.agent)
     key = jax.random.fold_in(jax.random.PRNGKey(cfg.seeds[seed_index]), 0x51DE0)
     result = {}
