@@ -9,7 +9,8 @@ pi_rl's mean noise; `train_success_per_seed` is the success rate of all episodes
 training (warm-up included, pi_rl sampling its noise). Writes summary.json (schema in the README)
 and one plot per task; runs go to runs/bench_kinetix/<preset>/<task>/<method>/ and resume when
 interrupted. Tasks of an earlier summary.json in --out with the same preset and seeds are kept, so
-tasks can be run one call at a time; every task records its own env_steps and command.
+tasks can be run one call at a time, and so can methods: a task's methods of an earlier call at the
+same env_steps are kept beside this call's; every task records its own env_steps and commands.
 """
 
 from __future__ import annotations
@@ -156,17 +157,23 @@ def main() -> None:
         results = compare.run_methods(tcfg, args.methods, runs, workers=args.workers, ray_address=args.ray_address,
                                   batch_methods=args.batch_methods)
         s = compare.summarise("kinetix", tcfg, results, None)
+        kept = summary["tasks"].get(task, {})
+        kept = kept.get("methods", {}) if kept.get("env_steps") == tcfg.env_steps else {}
         summary["tasks"][task] = {
             "env_steps": tcfg.env_steps, "command": summary["command"], "machine": summary["machine"],
-            "methods": {m: {k: r[k] for k in ("base_success", "base_success_per_seed", "base_noise", "final_success_mean", "final_success_stderr",
+            "methods": {**{m: r for m, r in kept.items() if m not in s["methods"]},
+                        **{m: {k: r[k] for k in ("base_success", "base_success_per_seed", "base_noise", "final_success_mean", "final_success_stderr",
                                                "final_success_per_seed", "train_success_per_seed", "curve", "train_curve",
                                                "final_success_sampled_mean", "final_success_sampled_stderr",
                                                "final_success_sampled_per_seed", "curve_sampled", "successes_per_hour_mean",
                                                "successes_per_hour_per_seed") if k in r}
-                        for m, r in s["methods"].items()},
+                           for m, r in s["methods"].items()}},
         }
+        if kept:
+            summary["tasks"][task]["commands"] = sorted({*previous["tasks"][task].get("commands", [previous["tasks"][task].get("command")]), summary["command"]} - {None})
         _derive(summary["tasks"][task])
-        compare.plot(s, out / f"{task.replace('/', '_')}.png", f"{task} ({args.preset})")
+        view = {"methods": summary["tasks"][task]["methods"], "d": summary["d"], "d_rl": summary["d_rl"], "seeds": summary["seeds"]}
+        compare.plot(view, out / f"{task.replace('/', '_')}.png", f"{task} ({args.preset})")
         summary["wall_s"] = time.time() - t0
         checkpoint.write_json(out / "summary.json", summary)
         print(compare.table(s), flush=True)

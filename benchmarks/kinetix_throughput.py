@@ -8,13 +8,17 @@ a second figure with the preset's evaluations and checkpoint writes counted in; 
 `scan(vmap(step))` throughput of the same level in the same run; XLA's FLOP count of one update
 and the matmul FLOP/s this CPU reaches, giving the update rate a pure-FLOP bound would allow.
 The base policy is the level's shipped one unless --base-policy names another; its file also
-carries the varying observation features the CPU preset keeps for pi_rl.
+carries the varying observation features the CPU preset keeps for pi_rl. `--processes 1 2` also
+measures two pinned single-core processes running at once (how the local sweep runs the matrix on
+two cores) and adds their rates; the FLOP limit is always that of the whole CPU.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -77,21 +81,22 @@ def update_flops(cfg, obs_dim, w_dim) -> float:
     return float(cost["flops"])
 
 
-def loop_throughput(cfg, methods, iters: int, repeats: int = 2) -> dict:
+def loop_throughput(cfg, methods, iters: int, repeats: int = 2, before_timing=lambda: None) -> dict:
     """The training block of `methods` (equal shapes, one program) x the preset's seeds, and the
     same with the preset's evaluations (mean and, with eval_sampled, sampled noise over
     eval_episodes, every eval_every env steps) and checkpoint writes counted in."""
     cfgs = [dataclasses.replace(cfg, method=m) for m in methods]
     env, spec, policy, seeds, rtc = train.setup_batch(cfgs)
     num_updates = cfg.sac.utd * cfg.num_envs
-    _, train_j, eval_j = train._block_fns(env, spec, num_updates, cfg.eval_episodes)
+    warm_j, train_j, eval_j = train._block_fns(env, spec, num_updates, cfg.eval_episodes)
     ts = jax.vmap(lambda s: train.init_state(cfg, env, spec, s))(seeds)
     ts = jax.tree_util.tree_map(lambda x: x.copy(), ts)
-    ts = jax.vmap(lambda t, r: train.collect(env, spec, policy, "warmup", t, r)[0])(ts, rtc)  # a non-empty buffer
+    ts = warm_j(policy, ts, rtc, cfg.warmup_transitions // cfg.num_envs)  # the buffer a run starts training from
     t = time.perf_counter()
     ts, _ = train_j(policy, ts, rtc, iters)
     jax.block_until_ready(ts)
     compile_s = time.perf_counter() - t
+    before_timing()
     best = float("inf")
     for _ in range(repeats):  # the state is donated: each call continues from the last
         t = time.perf_counter()
@@ -110,7 +115,7 @@ def loop_throughput(cfg, methods, iters: int, repeats: int = 2) -> dict:
         eval_s += time.perf_counter() - t
     import tempfile
 
-    capacity = ts.buffer.capacity
+    capacity = cfg.buffer_capacity  # (the vmapped buffer's leading axis is the runs')
 
     def save_time(rows):  # a checkpoint of runs whose buffers hold `rows` rows each
         with tempfile.TemporaryDirectory() as tmp:
@@ -137,6 +142,47 @@ def loop_throughput(cfg, methods, iters: int, repeats: int = 2) -> dict:
     }
 
 
+def barrier(folder: Path, n: int, i: int) -> None:
+    """Wait until all `n` worker processes have compiled, so that their timed blocks overlap."""
+    (folder / f"ready{i}").touch()
+    while len(list(folder.glob("ready*"))) < n:
+        time.sleep(0.05)
+
+
+def processes_throughput(args, preset: str, n: int) -> dict:
+    """The loop of `preset` in `n` processes at once, process i pinned to core i (one XLA CPU client
+    of one thread each, as the local sweep runs the matrix); their rates add up."""
+    import subprocess
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        cmd = [sys.executable, __file__, "--level", args.level, "--presets", preset, "--methods", *args.methods,
+               "--iters", str(args.iters), "--buffer-capacity", str(args.buffer_capacity)]
+        cmd += ["--base-policy", args.base_policy] if args.base_policy else []
+        procs = [subprocess.Popen(["taskset", "-c", str(i % os.cpu_count()), *cmd, "--worker", f"{tmp}:{i}:{n}"])
+                 for i in range(n)]
+        if any(proc.wait() for proc in procs):
+            raise SystemExit("a worker process failed")
+        parts = [json.loads((Path(tmp) / f"result{i}.json").read_text()) for i in range(n)]
+    total = dict(parts[0], processes=n, runs=sum(r["runs"] for r in parts), per_process=parts)
+    for k in ("env_steps_per_s", "updates_per_s", "env_steps_per_s_with_eval"):
+        total[k] = sum(r[k] for r in parts)
+    return total
+
+
+def previous_figures(path: Path) -> dict:
+    """The figures an earlier version of the loop reached, kept beside the new ones: the `before` record of
+    `path` if it has one, else its presets' headline rates."""
+    if not path.exists():
+        return {}
+    old = json.loads(path.read_text())
+    if "before" in old:
+        return old["before"]
+    keys = ("env_steps_per_s", "updates_per_s", "updates_vs_flop_limit", "env_steps_vs_raw_env", "seeds", "num_envs")
+    return {"command": old.get("command"), "machine": old.get("machine"), "raw_env_steps_per_s": old.get("raw_env_steps_per_s"),
+            "presets": {n: {k: r[k] for k in keys if k in r} for n, r in old.get("presets", {}).items()}}
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--level", default="l/mjc_swimmer")
@@ -149,21 +195,41 @@ def main() -> None:
     p.add_argument("--buffer-capacity", type=int, default=100_000,
                    help="replay capacity for the measurement (the paper preset's 1M rows of 1382-dim states "
                         "need ~11 GB; capacity does not change the per-step work)")
+    p.add_argument("--processes", type=int, nargs="+", default=[1],
+                   help="process counts to measure (e.g. 1 2): the loop runs in that many processes at once, each "
+                        "pinned to one core, and their rates add up; the last count is the headline figure")
+    p.add_argument("--worker", default=None, help=argparse.SUPPRESS)  # DIR:INDEX:COUNT, a process of --processes
     args = p.parse_args()
+    if args.worker:
+        folder, i, n = args.worker.split(":")
+        cfg = dataclasses.replace(presets.get_preset(args.presets[0]), env=f"kinetix/{args.level}",
+                                  buffer_capacity=args.buffer_capacity, base_policy=args.base_policy)
+        r = loop_throughput(cfg, args.methods, args.iters, before_timing=lambda: barrier(Path(folder), int(n), int(i)))
+        checkpoint.write_json(Path(folder) / f"result{i}.json", r)
+        return
     env_name = f"kinetix/{args.level}"
+    before = previous_figures(Path(args.out))
     raw = raw_env_throughput(registry.make_env(env_name))
     peak = matmul_flops_per_s()
     out = {"benchmark": "kinetix_throughput", "command": "python " + " ".join(sys.argv), "machine": machine(),
            "level": args.level, "methods": args.methods, "buffer_capacity": args.buffer_capacity, "raw_env_steps_per_s": raw, "matmul_flops_per_s": peak, "presets": {}}
+    if before:
+        out["before"] = before
     for name in args.presets:
         cfg = dataclasses.replace(presets.get_preset(name), env=env_name,
                                   buffer_capacity=args.buffer_capacity, base_policy=args.base_policy)
-        r = loop_throughput(cfg, args.methods, args.iters)
-        flops = update_flops(cfg, r["obs_dim"], r["w_dim"])
-        r["update_flops"] = flops
-        r["flop_limit_updates_per_s"] = peak / flops
-        r["updates_vs_flop_limit"] = r["updates_per_s"] / r["flop_limit_updates_per_s"]
-        r["env_steps_vs_raw_env"] = r["env_steps_per_s"] / raw
+        by_processes = {}
+        for n in args.processes:
+            r = processes_throughput(args, name, n) if n > 1 else loop_throughput(cfg, args.methods, args.iters)
+            flops = update_flops(cfg, r["obs_dim"], r["w_dim"])
+            r["update_flops"] = flops
+            r["flop_limit_updates_per_s"] = peak / flops
+            r["updates_vs_flop_limit"] = r["updates_per_s"] / r["flop_limit_updates_per_s"]
+            r["env_steps_vs_raw_env"] = r["env_steps_per_s"] / raw
+            by_processes[str(n)] = r
+        r = dict(by_processes[str(args.processes[-1])])  # the headline: the last --processes count
+        if len(by_processes) > 1:
+            r["by_processes"] = by_processes
         out["presets"][name] = r
         print(name, {k: round(v, 3) if isinstance(v, float) else v for k, v in r.items()}, flush=True)
         checkpoint.write_json(Path(args.out), out)  # after every preset: a cut-short run keeps its results

@@ -219,6 +219,26 @@ def test_evaluate_counts_each_episode_once():
     assert float(rate) == 0.0
 
 
+@pytest.mark.parametrize(
+    "timing", [Timing(8, 4, 4, 1), Timing(8, 4, 3, 0), Timing(8, 4, 2, 1, first_chunk="zero_latency"),
+               Timing(8, 3, 2, 1, mode="sync")],
+)
+def test_a_cycle_whose_start_is_known_at_trace_time_equals_the_dynamic_cycle(timing):
+    """`starting=True` on a fresh episode and `starting=False` on one past its first cycle give the
+    same carry, transition and stats as reading `carry.start` (the evaluation's two plans)."""
+    env = TraceEnv(max_steps=40, action_dim=2)
+    spec = sim.RolloutSpec(timing=timing, rl_state="full", noise=NoiseConfig("full"))
+    policy = identity_policy(env.obs_dim, env.action_dim, timing.H)
+    carry = sim.init_carry(env, spec, jax.random.PRNGKey(0))
+    for j, starting in enumerate([True, False, False]):
+        key = jax.random.PRNGKey(100 + j)
+        ref = sim.run_cycle(env, spec, policy, None, "warmup", carry, key, auto_reset=False)
+        got = sim.run_cycle(env, spec, policy, None, "warmup", carry, key, auto_reset=False, starting=starting)
+        for a, b in zip(jax.tree_util.tree_leaves(ref), jax.tree_util.tree_leaves(got)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=f"cycle {j}")
+        carry = ref[0]
+
+
 def test_rl_features_prune_what_pi_rl_sees_but_not_the_base_policy():
     import dataclasses
 

@@ -183,7 +183,7 @@ def table(summary: dict) -> str:
 
 
 def plot(summary: dict, path: Path, title: str) -> None:
-    """Evaluation success vs environment steps per method (mean over seeds), the success of the
+    """Evaluation success vs environment steps per method (mean over seeds, a band of one stderr), the success of the
     training episodes (pi_rl sampling its noise) when recorded, and base success vs delay."""
     import matplotlib
 
@@ -205,6 +205,7 @@ def plot(summary: dict, path: Path, title: str) -> None:
         for m, r in methods.items():
             c = np.asarray(r["curve" if panel == "eval" else "train_curve"], float).reshape(-1, 3)
             (line,) = ax.plot(c[:, 0], c[:, 1], label=m, lw=2 if m.startswith("arli") else 1.3)
+            ax.fill_between(c[:, 0], c[:, 1] - c[:, 2], c[:, 1] + c[:, 2], color=line.get_color(), alpha=0.15, lw=0)
             if panel == "eval" and r.get("curve_sampled"):
                 c = np.asarray(r["curve_sampled"], float).reshape(-1, 3)
                 ax.plot(c[:, 0], c[:, 1], ls="--", color=line.get_color(), lw=line.get_linewidth())

@@ -260,12 +260,16 @@ def run_cycle(
     key: jax.Array,
     auto_reset: bool = True,
     rtc_scale: jax.Array | float = 1.0,
+    starting: bool | None = None,
 ) -> tuple[Carry, Transition, jax.Array, dict[str, jax.Array]]:
     """One decision cycle for one environment -> (carry, transition, transition_valid, stats).
 
     `rtc_scale` multiplies the RTC prefix weights (with `spec.rtc` set): 1 guides, 0 denoises
     exactly as without guidance (the correction is then 0), so runs with and without RTC can share
     one compiled program with a per-run value.
+    `starting` states `carry.start` when it is known at trace time (True: a fresh episode; False: an
+    episode past its first cycle): the program then holds one cycle plan, and without a prologue to
+    play it steps no env for one (under `vmap` a dynamic `carry.start` steps it in every cycle).
     """
     T = spec.timing
     H, d, L = T.H, T.d, T.cycle_length
@@ -273,7 +277,10 @@ def run_cycle(
     k_pro, k_w, k_steps, k_reset = jax.random.split(key, 4)
     # where each action of this cycle comes from: arli.schedule's plans, as constants at trace time
     first, steady = schedule.cycle_plan(T, first=True), schedule.cycle_plan(T, first=False)
-    pick = lambda name: jnp.where(carry.start, jnp.asarray(getattr(first, name)), jnp.asarray(getattr(steady, name)))
+    if starting is None:
+        pick = lambda name: jnp.where(carry.start, jnp.asarray(getattr(first, name)), jnp.asarray(getattr(steady, name)))
+    else:
+        pick = lambda name: jnp.asarray(getattr(first if starting else steady, name))
     kind, index, active, target = pick("kind"), pick("index"), pick("active"), pick("next_target")
 
     def decide(obs_rl, cur_committed, cur_valid):
@@ -289,7 +296,7 @@ def run_cycle(
 
     # 1. prologue: a new episode plays what is committed before its first decision (the hold)
     alive0 = ~carry.finished
-    n_pro = len(first.prologue)
+    n_pro = len(first.prologue) if starting is not False else 0
     if n_pro:
         env_state, obs, alive, pro = _play(
             env, carry.env_state, carry.obs, alive0 & carry.start,
@@ -330,7 +337,7 @@ def run_cycle(
     ended = out["done"].any()
     truncated = out["truncated"].any()
     failed_terminal = ended & ~success & ~truncated
-    discount = jnp.where(carry.start, spec.gamma**first.steps, spec.gamma**steady.steps).astype(jnp.float32)
+    discount = jnp.asarray(spec.gamma ** pick("steps"), jnp.float32)
     if spec.reward == "dsrl":
         # -1 per chunk; success absorbs at 0; a failure terminal absorbs at -1 forever
         reward = jnp.where(success, 0.0, jnp.where(failed_terminal, -1.0 / (1.0 - discount), -1.0))
@@ -379,11 +386,12 @@ def evaluate(
     carries = jax.vmap(lambda k: init_carry(env, spec, k))(jax.random.split(k_init, num_episodes))
     keys = jax.random.split(k_run, n_cycles)
 
-    def body(c):
+    def cycle(c, starting: bool):
         i, carries, successes = c
         step_keys = jax.random.split(keys[i], num_episodes)
         carries, _, _, stats = jax.vmap(
-            lambda c, kk: run_cycle(env, spec, policy, agent, act_mode, c, kk, auto_reset=False, rtc_scale=rtc_scale)
+            lambda c, kk: run_cycle(env, spec, policy, agent, act_mode, c, kk, auto_reset=False,
+                                    rtc_scale=rtc_scale, starting=starting)
         )(carries, step_keys)
         return i + 1, carries, successes | stats["successes"]
 
@@ -391,6 +399,7 @@ def evaluate(
         i, carries, _ = c
         return (i < n_cycles) & ~carries.finished.all()
 
-    init = (jnp.int32(0), carries, jnp.zeros((num_episodes,), bool))
-    _, _, successes = jax.lax.while_loop(running, body, init)
+    # every episode starts in the first cycle and none after it: two plans known at trace time
+    first = cycle((jnp.int32(0), carries, jnp.zeros((num_episodes,), bool)), starting=True)
+    _, _, successes = jax.lax.while_loop(running, lambda c: cycle(c, starting=False), first)
     return successes.mean()
