@@ -264,3 +264,60 @@ def test_learns_continuous_bandit():
     trained = err(agent)
     assert untrained > 0.1, untrained
     assert trained < 0.03, (trained, untrained, {k: float(v) for k, v in metrics.items()})
+
+
+def test_split_pixels_and_random_shift():
+    """Images at given offsets of a flat state come out stacked along channels and the rest in order;
+    a shift moves every image of a sample by one offset and leaves the other features alone."""
+    from arli.nn import random_shift, split_pixels
+
+    shape, n = (4, 5, 2), 40
+    x = jnp.arange(2 * (3 + n + 2 + n + 1), dtype=jnp.float32).reshape(2, -1)
+    offsets = (3, 3 + n + 2)
+    images, state = split_pixels(x, shape, offsets)
+    assert images.shape == (2, 4, 5, 4) and state.shape == (2, 6)
+    np.testing.assert_array_equal(images[..., :2], x[:, 3:3 + n].reshape(2, 4, 5, 2))
+    np.testing.assert_array_equal(images[..., 2:], x[:, offsets[1]:offsets[1] + n].reshape(2, 4, 5, 2))
+    np.testing.assert_array_equal(state, np.concatenate([x[:, :3], x[:, 3 + n:offsets[1]], x[:, -1:]], 1))
+    assert random_shift(jax.random.key(0), x, shape, offsets, pad=0) is x
+    y = random_shift(jax.random.key(1), x, shape, offsets, pad=1)
+    np.testing.assert_array_equal(split_pixels(y, shape, offsets)[1], state)
+    for b in range(2):
+        a = np.pad(np.asarray(images[b]), ((1, 1), (1, 1), (0, 0)), mode="edge")
+        got = np.asarray(split_pixels(y, shape, offsets)[0][b])
+        hits = [(i, j) for i in range(3) for j in range(3) if np.array_equal(a[i:i + 4, j:j + 5], got)]
+        assert hits, f"sample {b} is not a crop of its padded images"  # one shift for both frames
+    tiled = jnp.tile(x, (16, 1))  # 32 samples: some are shifted away from the centre crop
+    assert not np.array_equal(np.asarray(random_shift(jax.random.key(2), tiled, shape, offsets, pad=1)), np.asarray(tiled))
+
+
+def test_pixel_sac_learns_an_action_only_the_image_tells():
+    """Pixel SAC: a one-step bandit whose best action (+-0.5) is given by which half of the image is
+    lit, with a state vector that carries no information: the actor's CNN must read the image."""
+    shape, n = (8, 8, 1), 2048
+    k = jax.random.split(jax.random.key(0), 4)
+    side = jax.random.bernoulli(k[0], 0.5, (n,))
+    cols = jnp.arange(8) < 4
+    img = jnp.where(side[:, None, None], cols[None, None, :], ~cols[None, None, :]).astype(jnp.float32)
+    img = jnp.broadcast_to(img, (n, 8, 8)).reshape(n, 64)
+    obs = jnp.concatenate([jax.random.normal(k[1], (n, 2)), img], axis=1)  # state first, then the image
+    best = jnp.where(side, 0.5, -0.5)[:, None]
+    actions = jax.random.uniform(k[2], (n, 1), minval=-1.0, maxval=1.0)
+    data = {"obs": obs, "actions": actions, "rewards": -jnp.sum(jnp.square(actions - best), -1),
+            "masks": jnp.zeros((n,)), "discounts": jnp.full((n,), 0.99), "next_obs": obs}
+    buf = replay.add(replay.create(jax.tree_util.tree_map(lambda x: x[0], data), n), data)
+    cfg = sac.SACConfig(hidden=32, depth=2, num_critics=2, batch_size=64, actor_lr=1e-3, critic_lr=1e-3, temp_lr=1e-3,
+                        image_shape=shape, image_offsets=(2,), encoder_filters=8, encoder_layers=2,
+                        encoder_features=16, random_shift=1)
+    agent = sac.create(jax.random.key(1), cfg, obs.shape[1], 1)
+    assert agent.actor.trunk is not None and agent.critic.trunk is not None
+
+    def err(agent):
+        a = sac.sample_actions(agent, obs[:256], k[3], deterministic=True)
+        return float(jnp.mean(jnp.square(a - best[:256])))
+
+    untrained = err(agent)
+    agent, _ = sac.update_from_buffer(agent, buf, jax.random.key(2), num_steps=600)
+    trained = err(agent)
+    assert untrained > 0.15, untrained
+    assert trained < 0.05, (trained, untrained)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Callable
 
 import jax
@@ -79,3 +80,57 @@ class ConvEncoder(nnx.Module):
             x = jax.nn.relu(conv(x))
         x = self.out(x.reshape(x.shape[0], -1))
         return jnp.tanh(self.norm(x)).reshape(batch + (-1,))
+
+
+def split_pixels(x: jax.Array, image_shape: tuple[int, int, int], offsets: tuple[int, ...]) -> tuple[jax.Array, jax.Array]:
+    """A flat vector `[..., R]` holding images at `offsets` (each `H*W*C` values, row-major, channels
+    last) -> (the images stacked along channels `[..., H, W, C * len(offsets)]`, the other features
+    `[..., R - len(offsets) * H*W*C]` in their order)."""
+    n = math.prod(image_shape)
+    images = [x[..., o:o + n].reshape(x.shape[:-1] + tuple(image_shape)) for o in offsets]
+    edges = [0] + [e for o in sorted(offsets) for e in (o, o + n)] + [x.shape[-1]]
+    rest = [x[..., a:b] for a, b in zip(edges[::2], edges[1::2]) if b > a]
+    state = jnp.concatenate(rest, axis=-1) if rest else jnp.zeros(x.shape[:-1] + (0,), x.dtype)
+    return jnp.concatenate(images, axis=-1), state
+
+
+def random_shift(key: jax.Array, x: jax.Array, image_shape: tuple[int, int, int], offsets: tuple[int, ...],
+                 pad: int) -> jax.Array:
+    """DrQ's augmentation on flat vectors `[b, R]`: every sample's images are padded by `pad` pixels
+    (edge values repeated) and cropped back at one random offset in `[0, 2 pad]^2`, the same for all
+    images of a sample (its frames stay aligned); the other features are left as they are."""
+    if pad == 0 or not offsets:
+        return x
+    h, w, c = image_shape
+    n = h * w * c
+    shifts = jax.random.randint(key, (x.shape[0], 2), 0, 2 * pad + 1)
+
+    def crop(img, s):  # [H, W, C], [2]
+        padded = jnp.pad(img, ((pad, pad), (pad, pad), (0, 0)), mode="edge")
+        return jax.lax.dynamic_slice(padded, (s[0], s[1], 0), (h, w, c))
+
+    for o in offsets:
+        imgs = x[:, o:o + n].reshape(-1, h, w, c)
+        x = x.at[:, o:o + n].set(jax.vmap(crop)(imgs, shifts).reshape(-1, n))
+    return x
+
+
+class PixelTrunk(nnx.Module):
+    """The pixel SAC's input stage: a flat state holding images at `offsets` -> concat(ConvEncoder of
+    the images stacked along channels, the other features) (paper appendix: images of the current
+    and intermediate state along channels, joint states and intermediate actions as a vector)."""
+
+    def __init__(self, obs_dim: int, image_shape: tuple[int, int, int], offsets: tuple[int, ...], *, rngs: nnx.Rngs,
+                 filters: int = 32, layers: int = 4, features: int = 50):
+        h, w, c = image_shape
+        n = h * w * c
+        starts = sorted(offsets)
+        if not starts or starts[0] < 0 or starts[-1] + n > obs_dim or any(b < a + n for a, b in zip(starts, starts[1:])):
+            raise ValueError(f"image offsets {offsets} of {n}-value images do not fit a {obs_dim}-value state without overlap")
+        self.image_shape, self.offsets = (h, w, c), tuple(offsets)
+        self.encoder = ConvEncoder((h, w, c * len(offsets)), features, rngs=rngs, filters=filters, layers=layers)
+        self.out_dim = features + obs_dim - n * len(offsets)
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        images, state = split_pixels(x, self.image_shape, self.offsets)
+        return jnp.concatenate([self.encoder(images), state], axis=-1)

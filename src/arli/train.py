@@ -26,7 +26,7 @@ from arli.agents import dsrl, sac
 from arli.config import ConfigError
 from arli.data import replay
 from arli.envs import registry
-from arli.envs.base import Env
+from arli.envs.base import Env, is_host, seen_dim, view_image_shape
 from arli.methods import get_method
 from arli.metrics import successes_per_hour
 from arli.policies import flow
@@ -39,7 +39,7 @@ class TrainState:
 
     agent: sac.SACAgent
     buffer: replay.ReplayBuffer
-    carries: sim.Carry  # [N] per environment
+    carries: sim.Carry | None  # [N] per environment (None: a host env, whose episodes live in step clocks)
     rng: jax.Array
     env_steps: jax.Array
     transitions: jax.Array
@@ -100,55 +100,83 @@ def sac_config(cfg: presets.FinetuneConfig) -> sac.SACConfig:
     return cfg.residual_sac if get_method(cfg.method).residual else cfg.sac
 
 
+def agent_config(cfg: presets.FinetuneConfig, env: Env, spec: sim.RolloutSpec) -> sac.SACConfig:
+    """The SAC config of a run's agent: `sac_config`, with an image env's pixel layout filled in
+    (its images in s_rl, for pixel SAC's CNN)."""
+    conf = sac_config(cfg)
+    shape = view_image_shape(env)
+    if shape is None:
+        return conf
+    if spec.rl_features is not None:
+        raise ConfigError("rl_obs='varying' selects features of vector observations; use --rl-obs all with an image env")
+    return dataclasses.replace(conf, image_shape=shape, image_offsets=spec.obs_offsets(seen_dim(env), env.action_dim))
+
+
 def init_state(cfg: presets.FinetuneConfig, env: Env, spec: sim.RolloutSpec, seed: jax.Array) -> TrainState:
-    """A fresh agent, empty buffer and fresh episodes, every key derived from `seed`."""
+    """A fresh agent, empty buffer and fresh episodes, every key derived from `seed` (a host env's
+    episodes live in its step clocks, `arli.rollout.host`, and `carries` is None)."""
     root = jax.random.PRNGKey(seed)
     k_agent, k_env, k_run = (jax.random.fold_in(root, i) for i in range(3))
-    obs_dim = spec.rl_state_dim(env.obs_dim, env.action_dim)
+    obs_dim = spec.rl_state_dim(seen_dim(env), env.action_dim)
     w_dim = spec.w_dim(env.action_dim)
-    agent = sac.create(k_agent, sac_config(cfg), obs_dim, w_dim)
+    agent = sac.create(k_agent, agent_config(cfg, env, spec), obs_dim, w_dim)
     example = sim.make_transition(
         obs=jnp.zeros(obs_dim), actions=jnp.zeros(w_dim), rewards=jnp.float32(0), masks=jnp.float32(0),
         discounts=jnp.float32(0), next_obs=jnp.zeros(obs_dim),
     )
     buffer = replay.create(example, cfg.buffer_capacity)
-    carries = jax.vmap(lambda k: sim.init_carry(env, spec, k))(jax.random.split(k_env, cfg.num_envs))
+    carries = None if is_host(env) else jax.vmap(lambda k: sim.init_carry(env, spec, k))(jax.random.split(k_env, cfg.num_envs))
     z = jnp.zeros(4, jnp.int32)  # four distinct counters (a donated state may not alias its leaves)
     recent = replay.create({"steps": jnp.int32(0), "success": jnp.bool_(False)}, RECENT_EPISODES)
     return TrainState(agent, buffer, carries, k_run, z[0], z[1], z[2], z[3],
                       jnp.zeros((cfg.num_envs,), jnp.int32), recent)
 
 
+def cycle_keys(ts: TrainState, num_envs: int) -> tuple[jax.Array, jax.Array]:
+    """(the run's next rng, one key per environment) of a collection cycle."""
+    rng, key = jax.random.split(ts.rng)
+    return rng, jax.random.split(key, num_envs)
+
+
 def collect(env: Env, spec: sim.RolloutSpec, policy: flow.FlowPolicy, act_mode: sim.ActMode, ts: TrainState,
             rtc_scale: jax.Array | float = 1.0):
     """One decision cycle in every environment; the transitions go into the buffer."""
-    rng, key = jax.random.split(ts.rng)
-    keys = jax.random.split(key, ts.carries.start.shape[0])
+    rng, keys = cycle_keys(ts, ts.carries.start.shape[0])
     carries, trans, valid, stats = jax.vmap(
         lambda c, k: sim.run_cycle(env, spec, policy, ts.agent, act_mode, c, k, rtc_scale=rtc_scale)
     )(ts.carries, keys)
     if spec.residual:  # [N, L] per-step transitions -> [N * L]
         trans, valid = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), (trans, valid))
+    return absorb(ts.replace(carries=carries, rng=rng), trans, valid, stats), stats
+
+
+def absorb(ts: TrainState, trans: sim.Transition, valid: jax.Array, stats: dict) -> TrainState:
+    """A cycle's transitions (`valid` ones) into the buffer and its per-environment stats ([N]
+    env_steps, episodes, successes) into the run's counters and recent-episode window."""
     buffer = replay.add(ts.buffer, trans, valid)
     steps = ts.episode_steps + stats["env_steps"]  # [N]
     recent = replay.add(ts.recent, {"steps": steps, "success": stats["successes"]}, stats["episodes"])
-    ts = ts.replace(
-        buffer=buffer, carries=carries, rng=rng, recent=recent,
+    return ts.replace(
+        buffer=buffer, recent=recent,
         episode_steps=jnp.where(stats["episodes"], 0, steps),
         env_steps=ts.env_steps + stats["env_steps"].sum(),
         transitions=ts.transitions + valid.sum(),
         episodes=ts.episodes + stats["episodes"].sum(),
         successes=ts.successes + stats["successes"].sum(),
     )
-    return ts, stats
+
+
+def learn(ts: TrainState, num_updates: int):
+    """`num_updates` SAC gradient steps on the run's buffer -> (state, mean metrics)."""
+    rng, key = jax.random.split(ts.rng)
+    agent, metrics = sac.update_from_buffer(ts.agent, ts.buffer, key, num_updates)
+    return ts.replace(agent=agent, rng=rng), metrics
 
 
 def train_iteration(env, spec, policy, num_updates: int, ts: TrainState, rtc_scale: jax.Array | float = 1.0):
     """Collect one cycle with pi_rl, then `num_updates` SAC gradient steps (UTD x envs)."""
     ts, _ = collect(env, spec, policy, "policy", ts, rtc_scale)
-    rng, key = jax.random.split(ts.rng)
-    agent, metrics = sac.update_from_buffer(ts.agent, ts.buffer, key, num_updates)
-    return ts.replace(agent=agent, rng=rng), metrics
+    return learn(ts, num_updates)
 
 
 def _block_fns(env: Env, spec: sim.RolloutSpec, num_updates: int, eval_episodes: int):
@@ -228,10 +256,10 @@ def load_base_policy(cfg: presets.FinetuneConfig, env: Env) -> tuple[flow.FlowPo
     path = registry.base_policy_path(cfg.env, cfg.base_policy)
     policy, meta = flow.load_policy(path)
     pc = policy.config
-    if (pc.obs_dim, pc.action_dim, pc.H) != (env.obs_dim, env.action_dim, cfg.timing.H):
+    if (pc.obs_dim, pc.action_dim, pc.H) != (seen_dim(env), env.action_dim, cfg.timing.H):
         raise ConfigError(
             f"base policy {path} has obs_dim={pc.obs_dim}, action_dim={pc.action_dim}, H={pc.H} but env "
-            f"{cfg.env!r} has obs_dim={env.obs_dim}, action_dim={env.action_dim} and the config has "
+            f"{cfg.env!r} has obs_dim={seen_dim(env)}, action_dim={env.action_dim} and the config has "
             f"H={cfg.timing.H}; pass a matching --base-policy or set --timing.H {pc.H}"
         )
     return policy, meta
@@ -335,7 +363,13 @@ def finetune_batch(cfgs, run_dirs, resume: bool = False, progress: bool = True) 
     S = len(cfg.seeds)
     runs = [_Run(c, Path(d), slice(i * S, (i + 1) * S)) for i, (c, d) in enumerate(zip(cfgs, run_dirs))]
     num_updates = sac_config(cfg).utd * cfg.num_envs * spec.transitions_per_cycle
-    warm_j, train_j, eval_j = _block_fns(env, spec, num_updates, cfg.eval_episodes)
+    if is_host(env):  # the same three programs, run by the host engine's step clocks
+        from arli.rollout.host import HostPrograms
+
+        warm_j, train_j, eval_j = HostPrograms(env, spec, policy, cfg.num_envs, num_updates, cfg.eval_episodes,
+                                               seeds, rtc_scale).programs()
+    else:
+        warm_j, train_j, eval_j = _block_fns(env, spec, num_updates, cfg.eval_episodes)
     eval_key = lambda i: _eval_keys(seeds, i)
     digest = base_policy_digest(cfg)
     template = jax.vmap(lambda s: init_state(cfg, env, spec, s))(seeds)

@@ -29,7 +29,7 @@ import optax
 from flax import nnx, struct
 
 from arli.data import replay
-from arli.nn import MLP
+from arli.nn import MLP, PixelTrunk, random_shift
 
 Batch = dict[str, jax.Array]
 
@@ -87,6 +87,21 @@ class SACConfig:
     units (ResFiT: 0.05)."""
     noise_clip: float = 0.1
     """Deterministic actor: each noise coordinate is clipped to [-noise_clip, noise_clip]."""
+    image_shape: tuple[int, int, int] | None = None
+    """Pixel SAC: the shape `(H, W, C)` of each image the flat state holds (row-major, channels last,
+    values in [0, 1]); None: an MLP on the flat state. Set with `image_offsets` by the training code
+    from the env's observation layout (`arli.train.sac_config`)."""
+    image_offsets: tuple[int, ...] = ()
+    """Pixel SAC: where each image starts in the flat state (the current and the intermediate
+    state's frames); they are stacked along channels for one CNN, the rest is a vector."""
+    encoder_filters: int = 32
+    """Pixel SAC: channels of each of the CNN's 3x3 convolutions (paper: 32)."""
+    encoder_layers: int = 4
+    """Pixel SAC: number of convolutions (paper: 4; strides 2, 1, 1, 1)."""
+    encoder_features: int = 50
+    """Pixel SAC: the CNN's output features (Dense, LayerNorm, tanh; DrQ's 50)."""
+    random_shift: int = 4
+    """Pixel SAC: DrQ's random-shift augmentation of every sampled state, in pixels of padding (0: off)."""
 
     def __post_init__(self) -> None:
         def need(ok: bool, msg: str) -> None:
@@ -118,6 +133,19 @@ class SACConfig:
         need(self.actor in ("gaussian", "deterministic"), f"actor must be 'gaussian' or 'deterministic', got {self.actor!r}")
         need(self.explore_std >= 0 and self.noise_clip >= 0,
              f"explore_std and noise_clip must be >= 0, got {self.explore_std}, {self.noise_clip}")
+        if self.image_shape is not None:
+            object.__setattr__(self, "image_shape", tuple(int(v) for v in self.image_shape))
+            need(len(self.image_shape) == 3 and min(self.image_shape) >= 1, f"image_shape must be (H, W, C), got {self.image_shape}")
+        object.__setattr__(self, "image_offsets", tuple(int(v) for v in self.image_offsets))
+        need(not self.image_offsets or self.image_shape is not None, "image_offsets need an image_shape")
+        need(self.encoder_filters >= 1 and self.encoder_layers >= 1 and self.encoder_features >= 1,
+             "encoder_filters, encoder_layers and encoder_features must be >= 1")
+        need(self.random_shift >= 0, f"random_shift must be >= 0, got {self.random_shift}")
+
+    @property
+    def pixels(self) -> bool:
+        """Whether the networks read images through a CNN (pixel SAC)."""
+        return bool(self.image_offsets)
 
     def resolved_target_entropy(self, act_dim: int) -> float:
         """Target entropy: the configured value, else -act_dim/2 (paper tables: -d/2)."""
@@ -137,17 +165,29 @@ class SACConfig:
             )
 
 
+def _trunk(obs_dim: int, config: SACConfig, rngs: nnx.Rngs) -> tuple[PixelTrunk | None, int]:
+    """The pixel input stage of a network (None without images) and the width it hands on."""
+    if not config.pixels:
+        return None, obs_dim
+    trunk = PixelTrunk(obs_dim, config.image_shape, config.image_offsets, rngs=rngs, filters=config.encoder_filters,
+                       layers=config.encoder_layers, features=config.encoder_features)
+    return trunk, trunk.out_dim
+
+
 class Actor(nnx.Module):
-    """MLP (depth x hidden, ReLU) -> (mean, raw log-std) of the pre-tanh Gaussian."""
+    """MLP (depth x hidden, ReLU) -> (mean, raw log-std) of the pre-tanh Gaussian; with images, the MLP
+    reads the actor's own CNN features beside the state vector."""
 
     def __init__(self, obs_dim: int, act_dim: int, config: SACConfig, *, rngs: nnx.Rngs):
+        self.trunk, in_dim = _trunk(obs_dim, config, rngs)
         self.net = MLP(
-            obs_dim, config.hidden, config.depth, 2 * act_dim,
+            in_dim, config.hidden, config.depth, 2 * act_dim,
             rngs=rngs, zero_last=config.actor_zero_last,
         )
 
     def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
-        mean, log_std = jnp.split(self.net(obs), 2, axis=-1)  # [b, a] each
+        x = obs if self.trunk is None else self.trunk(obs)
+        mean, log_std = jnp.split(self.net(x), 2, axis=-1)  # [b, a] each
         return mean, log_std
 
 
@@ -162,11 +202,14 @@ def _apply_heads(heads: MLP, x: jax.Array) -> jax.Array:
 
 
 class CriticEnsemble(nnx.Module):
-    """E MLP heads with LayerNorm on concat(obs, act), params stacked on a leading [E] axis."""
+    """E MLP heads with LayerNorm on concat(obs, act), params stacked on a leading [E] axis; with
+    images, `obs` is first turned into the critic's CNN features and the state vector (one encoder
+    shared by the heads, separate from the actor's)."""
 
     def __init__(self, obs_dim: int, act_dim: int, config: SACConfig, *, rngs: nnx.Rngs):
         self.executed = config.critic_scores == "executed"
-        in_dim = obs_dim if self.executed else obs_dim + act_dim
+        self.trunk, feat_dim = _trunk(obs_dim, config, rngs)  # with images: one CNN for all heads
+        in_dim = feat_dim if self.executed else feat_dim + act_dim
 
         @nnx.split_rngs(splits=config.num_critics)
         @nnx.vmap(in_axes=(0,), out_axes=0)
@@ -182,8 +225,9 @@ class CriticEnsemble(nnx.Module):
         if self.executed:  # obs = (s, a_base): score (s, a_base + a_res)
             a = actions.shape[-1]
             x = jnp.concatenate([obs[..., :-a], obs[..., -a:] + actions], axis=-1)  # [b, o]
+            x = x if self.trunk is None else self.trunk(x)
         else:
-            x = jnp.concatenate([obs, actions], axis=-1)  # [b, o + a]
+            x = jnp.concatenate([obs if self.trunk is None else self.trunk(obs), actions], axis=-1)  # [b, o + a]
         return _apply_heads(self.heads, x)[..., 0]  # [E, b]
 
 
@@ -207,7 +251,8 @@ def _optimizers(config: SACConfig) -> tuple[optax.GradientTransformation, ...]:
     return optax.adam(config.actor_lr), optax.adam(config.critic_lr), optax.adam(config.temp_lr)
 
 
-_ARCH_FIELDS = ("hidden", "depth", "num_critics", "critic_layer_norm", "actor_zero_last", "critic_scores")
+_ARCH_FIELDS = ("hidden", "depth", "num_critics", "critic_layer_norm", "actor_zero_last", "critic_scores",
+                "image_shape", "image_offsets", "encoder_filters", "encoder_layers", "encoder_features")
 
 
 @functools.partial(jax.jit, static_argnames=("arch", "obs_dim", "act_dim"))
@@ -340,8 +385,13 @@ def update(agent: SACAgent, batch: Batch, key: jax.Array) -> tuple[SACAgent, dic
     """One SAC gradient step (critic, actor, temperature, Polyak target); returns a new agent."""
     config = agent.config
     actor_tx, critic_tx, temp_tx = _optimizers(config)
-    next_key, subset_key, actor_key = (jax.random.fold_in(key, i) for i in range(3))
+    next_key, subset_key, actor_key, shift_key = (jax.random.fold_in(key, i) for i in range(4))
     alpha = jnp.exp(agent.log_alpha)
+    if config.pixels and config.random_shift:  # DrQ: s and s' shifted independently
+        k_obs, k_next = jax.random.split(shift_key)
+        shift = functools.partial(random_shift, image_shape=config.image_shape, offsets=config.image_offsets,
+                                  pad=config.random_shift)
+        batch = dict(batch, obs=shift(k_obs, batch["obs"]), next_obs=shift(k_next, batch["next_obs"]))
 
     # Critic.
     next_actions, next_log_prob = sample_with_log_prob(config, agent.actor, batch["next_obs"], next_key)

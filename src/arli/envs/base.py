@@ -12,11 +12,18 @@ pure functions over an explicit state pytree:
 
 `success` is true on the step the task is solved (the episode then ends); `truncated` is true on a
 time-out step that is not a success.
+
+A host env (`host = True`, e.g. MuJoCo) implements the same methods in plain Python; arli drives
+it with the host engine's step clock instead of `jit`. An image env also has `view(obs)`, the
+flat float32 vector its policies read (the `image_shape` image in [0, 1], row-major, channels last,
+first; then the state vector), of size `view_dim`, and is finetuned by pixel SAC.
 """
 
 from __future__ import annotations
 
-from typing import Any, Protocol
+import dataclasses
+import functools
+from typing import Any, ClassVar, Protocol
 
 import jax
 
@@ -70,3 +77,42 @@ class Wrapper:
 
     def hold_action(self, state) -> jax.Array:
         return self.env.hold_action(state)
+
+
+def is_host(env) -> bool:
+    """Whether an env runs on the host (not traceable by JAX)."""
+    return bool(getattr(env, "host", False))
+
+
+def seen_dim(env) -> int:
+    """Size of the observation vector the policies read: an image env's `view`, else `obs_dim`."""
+    return int(getattr(env, "view_dim", env.obs_dim))
+
+
+def view_image_shape(env) -> tuple[int, int, int] | None:
+    """The image shape at the start of an image env's `view` (None: a vector env)."""
+    return tuple(env.image_shape) if hasattr(env, "view") and hasattr(env, "image_shape") else None
+
+
+@functools.lru_cache(maxsize=8)
+def _jitted(env) -> tuple[Any, Any, Any]:
+    return jax.jit(env.reset), jax.jit(env.step), jax.jit(env.hold_action)
+
+
+@dataclasses.dataclass(frozen=True)
+class HostEnv(Wrapper):
+    """A pure-JAX env run as a host env (`host/<name>` in the registry): its jitted methods called one
+    step at a time from Python, so everything a MuJoCo env goes through (the host engine's step
+    clocks, `arli.rollout.host`) can be checked against the jitted loop on the same task."""
+
+    env: Env
+    host: ClassVar[bool] = True
+
+    def reset(self, key):
+        return _jitted(self.env)[0](key)
+
+    def step(self, state, action, key):
+        return _jitted(self.env)[1](state, action, key)
+
+    def hold_action(self, state):
+        return _jitted(self.env)[2](state)

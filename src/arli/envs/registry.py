@@ -11,8 +11,14 @@ from arli.envs.base import Env
 
 def make_env(name: str, action_noise: float = 0.0) -> Env:
     """`toy`, `kinetix/<level name or level JSON path>` or `aloha/transfer_cube` (MuJoCo, the
-    `aloha` extra; host-side, driven by the runtime's engine); `action_noise` is the std of
-    Gaussian noise a Kinetix level adds to every action (the RTC benchmark's 0.1)."""
+    `aloha` extra; host-side, driven by the runtime's engine); `host/<name>` runs a pure-JAX one
+    on the host engine too (`arli.envs.base.HostEnv`). `action_noise` is the std of Gaussian noise
+    a Kinetix level adds to every action (the RTC benchmark's 0.1)."""
+    if name.startswith("host/"):
+        from arli.envs.base import HostEnv
+
+        inner = make_env(name.removeprefix("host/"), action_noise)
+        return inner if getattr(inner, "host", False) else HostEnv(inner)
     if action_noise and not name.startswith("kinetix/"):
         raise ConfigError(f"env_action_noise applies to Kinetix levels, not to {name!r}; leave it at 0")
     if name == "toy":
@@ -41,6 +47,7 @@ def base_policy_path(env_name: str, override: str | None = None) -> Path:
     """The base policy to load: `override` if given, else the one shipped in `arli/assets/policies`."""
     if override is not None:
         return Path(override)
+    env_name = env_name.removeprefix("host/")
     path = Path(str(resources.files("arli") / "assets" / "policies" / shipped_policy_name(env_name)))
     if not path.exists():
         build = f"arli pretrain {env_name}" if env_name.startswith("kinetix/") else f"arli train-base --env {env_name}"

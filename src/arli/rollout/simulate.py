@@ -104,6 +104,15 @@ class RolloutSpec:
             n += obs_dim
         return n
 
+    def obs_offsets(self, obs_dim: int, action_dim: int) -> tuple[int, ...]:
+        """Where each observation s_rl holds starts in it: s_{t-d} at 0, and s_{t-d_rl} after the
+        intermediate actions for the `state` and `full` variants (pixel SAC finds its images there)."""
+        if self.rl_features is not None:
+            obs_dim = len(self.rl_features)
+        if self.residual or self.rl_state in ("naive", "actions"):
+            return (0,)
+        return (0, obs_dim + (self.timing.d * action_dim if self.rl_state == "full" else 0))
+
     def w_dim(self, action_dim: int) -> int:
         """Size of pi_rl's output (w, or a_res for residual RL)."""
         return action_dim if self.residual else dsrl.w_dim(self.noise, self.timing.H, action_dim)
