@@ -268,3 +268,72 @@ def test_step_clock_drives_aloha_with_an_image_policy_rendering_only_what_it_rea
     assert len(renders) == len(clock.views) <= 2 * 7 + 1 < clock.t, (len(renders), clock.t)
     assert all(o.transition is not None and o.transition["obs"].shape == (2 * env.view_dim + 2 * env.action_dim,)
                for o in outs)
+
+
+def write_tiny_demos(env, plan, root, lengths=((0, 12), (5, 7))):
+    """A LeRobot-layout folder of short replays of the scripted plan (seed, steps) each."""
+    from arli.pretrain import aloha_dataset as D
+
+    actions, _ = plan
+    records = []
+    for seed, n in lengths:
+        ep = aloha_script.replay(env, seed, actions[:n])
+        images = np.stack([env.render(aloha.AlohaObs(state=s, qpos=q)) for s, q in zip(ep.state, ep.qpos)])
+        records.append(D.EpisodeRecord(images=images, state=ep.state, env_state=ep.qpos[:, 16:23].astype(np.float32),
+                                       action=ep.action, reward=ep.reward, success=ep.success, seed=seed))
+    D.write_dataset(root, records, data_files_size_in_mb=1)
+    return records
+
+
+def test_bc_chunks_and_image_base_policy_from_demonstrations(env, plan, tmp_path):
+    """Each frame starts a chunk of its episode's next H targets, the hold (its last target) past the
+    end and masked out; observations are `AlohaEnv.view`'s vector; BC gives an image flow policy
+    the env's engine can load."""
+    pytest.importorskip("pyarrow")
+    from arli.pretrain import aloha as A
+    from arli.pretrain import aloha_dataset as D
+
+    records = write_tiny_demos(env, plan, tmp_path / "demos")
+    data = A.chunk_dataset(D.load_dataset(tmp_path / "demos"), H=8)
+    assert data["obs"].shape == (19, env.view_dim) and data["actions"].shape == (19, 8, 14)
+    first = records[0]
+    np.testing.assert_allclose(data["obs"][3], env.view(aloha.AlohaObs(state=first.state[3], qpos=None,
+                                                                       image=first.images[3])), atol=1e-6)
+    np.testing.assert_array_equal(data["actions"][2], first.action[2:10])
+    np.testing.assert_array_equal(data["mask"][9], [True, True, True] + [False] * 5)  # frames 9, 10, 11 remain
+    np.testing.assert_array_equal(data["actions"][9, 3:], np.repeat(first.action[-1:], 5, axis=0))
+    np.testing.assert_array_equal(data["episode"], [0] * 12 + [1] * 7)
+    cfg = A.AlohaBCConfig(H=8, epochs=2, hidden=16, depth=1, context_dim=8, cnn_filters=4, cnn_layers=2, cnn_features=8,
+                          batch_size=8)
+    policy, meta = A.train_base(tmp_path / "demos", cfg, progress=False)
+    assert policy.config.obs_dim == env.view_dim and policy.config.image_shape == env.image_shape
+    assert meta["demo_samples"] == 19 and meta["demo_episodes"] == 2 and np.isfinite(meta["bc_loss"]).all()
+
+
+def test_pixel_finetune_smoke_on_aloha(env, plan, tmp_path):
+    """`arli finetune` on aloha/transfer_cube: the host engine's loop with pixel SAC (images of s_rl
+    stacked along channels) from an image base policy, warm-up, updates, an evaluation, a checkpoint."""
+    pytest.importorskip("pyarrow")
+    from arli import presets, train
+    from arli.agents.sac import SACConfig
+    from arli.config import Timing
+    from arli.policies import flow
+    from arli.pretrain import aloha as A
+
+    write_tiny_demos(env, plan, tmp_path / "demos")
+    cfg = A.AlohaBCConfig(H=8, epochs=1, hidden=16, depth=1, context_dim=8, cnn_filters=4, cnn_layers=2, cnn_features=8,
+                          batch_size=8)
+    policy, meta = A.train_base(tmp_path / "demos", cfg, progress=False)
+    flow.save_policy(tmp_path / "base.msgpack", policy, meta)
+    run = presets.FinetuneConfig(
+        env="aloha/transfer_cube", method="arli_rtc", base_policy=str(tmp_path / "base.msgpack"), timing=Timing(8, 4, 2, 1),
+        sac=SACConfig(hidden=16, depth=1, num_critics=2, batch_size=8, utd=1, b_w=2.0, encoder_filters=4, encoder_layers=2,
+                      encoder_features=8),
+        num_envs=1, env_steps=40, warmup_transitions=4, eval_every=20, eval_episodes=1, buffer_capacity=64, seeds=(0,))
+    summary = train.finetune(run, tmp_path / "run", progress=False)
+    assert summary["env_steps"] >= 40 and len(summary["curve"]) >= 2
+    rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert rows[-1]["train/transitions"][0] >= 10 and np.isfinite(rows[-1]["critic/loss"][0])
+    assert (tmp_path / "run" / "checkpoint.msgpack").exists()
+    agent = train.init_state(run, env, train.rollout_spec(run), np.int32(0)).agent
+    assert agent.config.image_offsets == (0, env.view_dim + 2 * 14) and agent.actor.trunk is not None

@@ -21,13 +21,16 @@ class TrainBase:
     """Train a base flow policy by behaviour cloning on expert demonstrations."""
 
     env: str = "toy"
-    """Task (`toy`; Kinetix levels: see `arli pretrain`)."""
+    """Task: `toy` (expert demonstrations generated here) or `aloha/transfer_cube` (an image flow
+    policy from the scripted demonstrations in `--demos`); Kinetix levels: see `arli pretrain`."""
     out: str = "runs/base/toy.msgpack"
     """Where to write the policy file."""
     seed: int = 0
     """Seed of demonstrations, initialisation and shuffling."""
     epochs: int = 20
     """BC epochs."""
+    demos: str = "runs/aloha/demos_scripted"
+    """aloha/transfer_cube: the LeRobotDataset folder of `benchmarks/aloha_demos.py`."""
     num_envs: int = 256
     """Parallel demonstration episodes."""
     episodes: int = 8
@@ -156,8 +159,18 @@ def _compare(args: list[str]) -> None:
 def _train_base(a: TrainBase) -> None:
     from arli.policies import flow
 
+    if a.env == "aloha/transfer_cube":
+        from arli.pretrain import aloha
+
+        if not Path(a.demos, "meta", "info.json").exists():
+            raise ConfigError(f"no demonstrations in {a.demos}; collect them with `python benchmarks/aloha_demos.py --root {a.demos}`")
+        policy, meta = aloha.train_base(a.demos, aloha.AlohaBCConfig(epochs=a.epochs, seed=a.seed))
+        flow.save_policy(a.out, policy, meta)
+        print(f"wrote {a.out}: {meta['demo_samples']} BC samples from {meta['demo_episodes']} episodes, "
+              f"final BC loss {meta['bc_loss'][-1]:.4f}")
+        return
     if a.env != "toy":
-        raise ConfigError(f"train-base builds the toy base policy; for {a.env!r} use `arli pretrain {a.env}`")
+        raise ConfigError(f"train-base builds the toy and Aloha base policies; for {a.env!r} use `arli pretrain {a.env}`")
     from arli.pretrain.toy import train_toy_base
 
     policy, meta = train_toy_base(seed=a.seed, num_envs=a.num_envs, episodes=a.episodes, epochs=a.epochs)

@@ -1,0 +1,91 @@
+"""The AlohaTransferCube base policy: an image flow policy trained by BC on scripted demonstrations.
+
+    arli train-base --env aloha/transfer_cube --demos runs/aloha/demos_scripted --out runs/base/aloha.msgpack
+
+The demonstrations are a LeRobotDataset folder (`benchmarks/aloha_demos.py`,
+`arli.pretrain.aloha_dataset`). Every frame starts a chunk of the next H joint targets of its
+episode; positions past the episode's end repeat its last target (the hold) and are left out of
+the BC loss (`flow.bc_loss(mask=...)`). The observation is what `AlohaEnv.view` gives the policies:
+the 64x64 `top` image in [0, 1], then the 14-dim joint state; the backbone is a CNN (`encode`) and
+the action expert a flow MLP (`denoise`, 10 Euler steps as the paper's pi0 setting).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+
+import numpy as np
+
+from arli.policies import flow
+
+
+@dataclasses.dataclass(frozen=True)
+class AlohaBCConfig:
+    """BC of the Aloha image flow policy (chunk 50 and 10 denoising steps, as the paper's base)."""
+
+    H: int = 50
+    """Chunk length (the paper's H = 50)."""
+    num_steps: int = 10
+    """Euler steps of the sampler (the paper: 10)."""
+    epochs: int = 30
+    """BC epochs over every frame's chunk."""
+    hidden: int = 256
+    """Width of the backbone and expert MLPs."""
+    depth: int = 3
+    """Hidden layers of each MLP."""
+    context_dim: int = 128
+    """Backbone output the expert conditions on."""
+    cnn_filters: int = 32
+    """Channels of the CNN's 3x3 convolutions."""
+    cnn_layers: int = 4
+    """Convolutions of the CNN (stride 2, then 1)."""
+    cnn_features: int = 64
+    """The CNN's feature vector."""
+    batch_size: int = 256
+    """BC minibatch."""
+    lr: float = 3e-4
+    """Adam learning rate."""
+    seed: int = 0
+    """Initialisation and shuffling."""
+
+
+def chunk_dataset(frames: dict, H: int) -> dict:
+    """Frames of `aloha_dataset.load_dataset` -> {obs [M, S*S*3 + 14] (AlohaEnv.view's layout),
+    actions [M, H, 14], mask [M, H], episode [M]}: one chunk per frame, padded with the episode's
+    last target past its end."""
+    ep, frame = frames["episode_index"], frames["frame_index"]
+    order = np.lexsort((frame, ep))
+    ep, act = ep[order], frames["action"][order]
+    images = frames["image"][order]
+    starts = np.r_[0, np.flatnonzero(np.diff(ep)) + 1]
+    ends = np.r_[starts[1:], ep.shape[0]]
+    end_of = np.repeat(ends, ends - starts)  # per frame: one past its episode's last frame
+    src = np.arange(ep.shape[0])[:, None] + np.arange(H)[None, :]
+    mask = src < end_of[:, None]
+    src = np.minimum(src, end_of[:, None] - 1)
+    obs = np.concatenate([images.reshape(images.shape[0], -1).astype(np.float32) / 255.0,
+                          frames["state"][order].astype(np.float32)], axis=1)
+    return {"obs": obs, "actions": act[src].astype(np.float32), "mask": mask, "episode": ep}
+
+
+def train_base(demos: str | Path, config: AlohaBCConfig = AlohaBCConfig(), progress: bool = True) -> tuple[flow.FlowPolicy, dict]:
+    """BC on a demonstration folder -> (policy, metadata for its file and model card)."""
+    from arli.pretrain import aloha_dataset
+
+    t0 = time.time()
+    frames = aloha_dataset.load_dataset(demos)
+    data = chunk_dataset(frames, config.H)
+    size = frames["image"].shape[1]
+    pc = flow.FlowPolicyConfig(
+        obs_dim=data["obs"].shape[1], action_dim=data["actions"].shape[2], H=config.H, hidden=config.hidden,
+        depth=config.depth, context_dim=config.context_dim, num_steps=config.num_steps, image_shape=(size, size, 3),
+        cnn_filters=config.cnn_filters, cnn_layers=config.cnn_layers, cnn_features=config.cnn_features,
+    )
+    policy, losses = flow.train_bc(pc, data["obs"], data["actions"], mask=data["mask"], seed=config.seed,
+                                   epochs=config.epochs, batch_size=config.batch_size, lr=config.lr, progress=progress)
+    meta = {"env": "aloha/transfer_cube", "demos": str(demos), "demo_episodes": int(np.unique(data["episode"]).size),
+            "demo_samples": int(data["obs"].shape[0]), "bc_loss": [float(x) for x in losses],
+            "bc": dataclasses.asdict(config), "wall_s": time.time() - t0}
+    return policy, meta
