@@ -47,3 +47,15 @@ def test_host_run_resumes_with_new_episodes(tmp_path):
     rows = checkpoint.read_jsonl(tmp_path / "metrics.jsonl")
     assert summary["env_steps"] >= 320 and rows[-1]["env_steps_mean"] >= 320
     assert [r["iteration"] for r in rows] == sorted({r["iteration"] for r in rows})
+
+
+def test_base_success_by_delay_on_the_host_equals_the_jitted_table():
+    """The base table of a host env is played by the engine with the simulator's keys: on host/toy
+    it equals the jitted table of toy, cell by cell."""
+    from arli.experiments.compare import base_success_by_delay
+
+    cfg = presets.get_preset("debug_toy")
+    jit = base_success_by_delay(cfg, [0, 2], 6)
+    host = base_success_by_delay(dataclasses.replace(cfg, env="host/toy"), [0, 2], 6)
+    wins = lambda table: {d: {k: round(v * 6) for k, v in row.items()} for d, row in table.items()}  # noqa: E731
+    assert wins(host) == wins(jit) and any(v > 0 for row in wins(jit).values() for v in row.values()), (host, jit)

@@ -105,6 +105,28 @@ PRESETS: dict[str, FinetuneConfig] = {
         rl_obs="varying", gamma=0.999, num_envs=8, env_steps=200_000, warmup_transitions=512,
         eval_every=10_000, eval_episodes=50, eval_sampled=True, buffer_capacity=100_000, seeds=(0, 1, 2),
     ),
+    # Paper appendix tables (AlohaTransferCube, pixel SAC): exact values; a GPU preset. H = 50, e = 25,
+    # d = 20, d_rl = 10, 10 critics, UTD 25, b_w 2.0, 1000 warm-up transitions with N(0, 0.3) noise,
+    # RTC beta 10; the CNN of 4 x 32 filters and random shifts of 4 pixels. The replay holds the
+    # 64x64 images of s_rl as floats (~200 kB per transition), hence its capacity.
+    "paper_aloha": FinetuneConfig(
+        env="aloha/transfer_cube", timing=Timing(H=50, e=25, d=20, d_rl=10), noise=dsrl.PAPER_ALOHA_NOISE,
+        rtc=RTCConfig("exp", 10.0), sac=dsrl.PAPER_ALOHA_SAC, residual_sac=residual.PAPER_ALOHA_RESIDUAL_SAC,
+        gamma=0.999, num_envs=1, env_steps=50_000, warmup_transitions=1000, eval_every=5_000, eval_episodes=50,
+        buffer_capacity=10_000,
+    ),
+    # AlohaTransferCube on 2 CPU cores: the paper's timing, networks of 3 x 128 with a CNN of 4 x 16
+    # filters, 2 critics, UTD 2, batch 128, 400 warm-up transitions, 20 evaluation episodes;
+    # reported beside paper_aloha, never for it.
+    "cpu_aloha": FinetuneConfig(
+        env="aloha/transfer_cube", timing=Timing(H=50, e=25, d=20, d_rl=10), noise=dsrl.PAPER_ALOHA_NOISE,
+        rtc=RTCConfig("exp", 10.0),
+        sac=dataclasses.replace(dsrl.PAPER_ALOHA_SAC, num_critics=2, utd=2, batch_size=128, encoder_filters=16),
+        residual_sac=dataclasses.replace(residual.PAPER_ALOHA_RESIDUAL_SAC, num_critics=2, utd=1, batch_size=128,
+                                         encoder_filters=16),
+        gamma=0.999, num_envs=1, env_steps=40_000, warmup_transitions=400, eval_every=10_000, eval_episodes=20,
+        buffer_capacity=4_000, seeds=(0, 1, 2),
+    ),
     # The toy task on 2 CPU cores: 2 critics, 2x128 nets, UTD 2, 8 envs per seed.
     # Residual RL there: the same networks, UTD 1 per step, and an actor lr of 1e-4 instead of the
     # paper's 1e-6, which moves a residual too little for a 30k-step budget.

@@ -15,6 +15,7 @@ import numpy as np
 
 from arli import checkpoint, presets, train
 from arli.envs import registry
+from arli.envs.base import is_host
 from arli.experiments import plots
 from arli.rollout import simulate as sim
 
@@ -44,8 +45,15 @@ def base_success_by_delay(cfg: presets.FinetuneConfig, delays, num_episodes: int
         for name, mode, rtc in [("async", "async", None), ("rtc", "async", cfg.rtc), ("sync", "sync", None)]:
             timing = dataclasses.replace(cfg.timing, d=d, d_rl=d_rl, mode=mode)
             spec = sim.RolloutSpec(timing=timing, rl_state="naive", rtc=rtc, noise=cfg.noise, b_w=cfg.sac.b_w)
-            f = jax.jit(lambda p, k, spec=spec: sim.evaluate(env, spec, p, None, act_mode, k, num_episodes))
-            row[name] = float(f(policy, jax.random.fold_in(jax.random.PRNGKey(seed), d)))
+            key = jax.random.fold_in(jax.random.PRNGKey(seed), d)
+            if is_host(env):  # the same episodes and keys, played by the host engine
+                from arli.rollout.host import HostPrograms
+
+                ev = HostPrograms(env, spec, policy, 1, 1, num_episodes, [seed], [1.0]).evaluate
+                row[name] = float(ev(policy, None, key[None], None, act_mode)[0])
+            else:
+                f = jax.jit(lambda p, k, spec=spec: sim.evaluate(env, spec, p, None, act_mode, k, num_episodes))
+                row[name] = float(f(policy, key))
         out[str(d)] = row
     return out
 
