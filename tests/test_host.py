@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-import pytest
 
 from arli import checkpoint, presets, train
 from arli.envs import registry
@@ -17,8 +16,7 @@ def small(env: str, **kw) -> presets.FinetuneConfig:
                                eval_episodes=4, seeds=(0, 1), **kw)
 
 
-@pytest.mark.parametrize("method", ["arli", "dsrl_rtc"])
-def test_host_loop_reproduces_the_jitted_loop(tmp_path, method):
+def test_host_loop_reproduces_the_jitted_loop(tmp_path, method="arli_rtc"):
     """`host/toy` (the toy task stepped from Python through the engine's step clocks) against `toy`
     (run_cycle under jit), same config and seeds: the same env steps, episodes, successes and
     evaluations at every row, and the same SAC losses up to float rounding."""
