@@ -25,6 +25,7 @@ import time
 from pathlib import Path
 
 from arli import checkpoint, presets, train
+from arli.envs import registry
 from arli.envs.registry import base_policy_path
 from arli.experiments import plots
 from arli.experiments.compare import base_success_by_delay, machine
@@ -39,6 +40,7 @@ def main() -> None:
     p.add_argument("--normal", action="store_true", help="also measure plain N(0, I) repeated noise")
     p.add_argument("--delays", nargs="+", type=int, default=[0, 1, 2, 3, 4])
     p.add_argument("--out", default="results/kinetix/base")
+    p.add_argument("--base-policy", default=None, help="a base policy file instead of the level's shipped one")
     args = p.parse_args()
     base_cfg = dataclasses.replace(presets.get_preset(args.preset), method="dsrl")
     out = {"benchmark": "kinetix_base", "command": "python " + " ".join(sys.argv), "machine": machine(),
@@ -51,9 +53,9 @@ def main() -> None:
         out["levels"] = {k: v for k, v in previous.get("levels", {}).items() if k not in args.levels}
         out["missing"] = [m for m in previous.get("missing", []) if m["level"] not in args.levels]
     for level in args.levels:
-        env = f"kinetix/{level}"
+        env = registry.task_env(level)
         try:
-            path = base_policy_path(env)
+            path = base_policy_path(env, args.base_policy)
         except FileNotFoundError as err:
             out["missing"].append({"level": level, "reason": str(err)})
             continue
@@ -61,7 +63,8 @@ def main() -> None:
         by_noise = {}
         runs = [(kind, "warmup") for kind in args.noise] + ([("repeated", "base")] if args.normal else [])
         for kind, mode in runs:
-            cfg = dataclasses.replace(base_cfg, env=env, noise=dataclasses.replace(base_cfg.noise, kind=kind))
+            cfg = dataclasses.replace(base_cfg, env=env, base_policy=args.base_policy,
+                                      noise=dataclasses.replace(base_cfg.noise, kind=kind))
             name = train.start_noise_description(cfg) if mode == "warmup" else f"{kind} N(0, I), unclipped"
             by_noise[name] = base_success_by_delay(cfg, args.delays, args.episodes, act_mode=mode)
             print(level, name, json.dumps(by_noise[name]), flush=True)

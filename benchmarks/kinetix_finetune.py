@@ -1,4 +1,6 @@
 """Kinetix finetuning experiment (paper section 4.1): methods x seeds per task -> results/kinetix/finetune/.
+A task is a Kinetix level (`l/mjc_swimmer`) or another env name (`aloha/transfer_cube` with
+`--preset cpu_aloha` or `paper_aloha`, whose summary has the same schema).
 
     python benchmarks/kinetix_finetune.py [--preset cpu_kinetix] [--tasks l/mjc_swimmer ...] [--methods ...]
                                  [--env-steps N] [--eval-every N] [--seeds 0 1 2] [--workers 2]
@@ -25,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from arli import checkpoint, presets
+from arli.envs import registry
 from arli.experiments import compare
 from arli.methods import get_method
 
@@ -64,10 +67,12 @@ def _claim(methods: dict, key: str = "final_success_mean") -> dict:
     """The paper's claim on one task, as gaps in final success with their stderr over seeds: ARLI
     against naive async DSRL without RTC (the paper's central comparison, goal >= +0.2), ARLI with
     RTC against DSRL with RTC (the ARLI state's share when both use RTC), against residual RL, and
-    against its base policy; also ARLI with RTC against naive DSRL."""
+    against its base policy; also ARLI with RTC against naive DSRL, and the state ablations
+    (intermediate actions or state alone) against DSRL where they ran."""
     out = {}
     for a, b in (("arli", "dsrl"), ("arli_rtc", "dsrl_rtc"), ("arli_rtc", "residual"), ("arli_rtc", None),
-                 ("arli", None), ("arli_rtc", "dsrl"), ("arli", "residual")):
+                 ("arli", None), ("arli_rtc", "dsrl"), ("arli", "residual"), ("arli_actions", "dsrl"),
+                 ("arli_state", "dsrl")):
         g = _gap(methods, a, b, key)
         if g is not None:
             out[f"{a}_minus_{b or 'base'}"] = g
@@ -97,6 +102,9 @@ def main() -> None:
     p.add_argument("--num-critics", type=int, default=None, help="override the preset's critic ensemble size")
     p.add_argument("--buffer-capacity", type=int, default=None,
                    help="override the replay capacity (the paper preset's 1M rows of 1382-dim states need ~11 GB per run)")
+    p.add_argument("--base-policy", default=None, help="a base policy file instead of the task's shipped one")
+    p.add_argument("--warmup-transitions", type=int, default=None, help="override the preset's warm-up transitions")
+    p.add_argument("--eval-episodes", type=int, default=None, help="override the preset's evaluation episodes")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--ray-address", default=None)
     p.add_argument("--batch-methods", action=argparse.BooleanOptionalAction, default=None,
@@ -127,6 +135,9 @@ def main() -> None:
         cfg = dataclasses.replace(cfg, seeds=tuple(args.seeds))
     if args.env_action_noise is not None:
         cfg = dataclasses.replace(cfg, env_action_noise=args.env_action_noise)
+    for field in ("base_policy", "warmup_transitions", "eval_episodes"):
+        if getattr(args, field) is not None:
+            cfg = dataclasses.replace(cfg, **{field: getattr(args, field)})
     if args.buffer_capacity:
         cfg = dataclasses.replace(cfg, buffer_capacity=args.buffer_capacity)
     for field, value in (("utd", args.utd), ("num_critics", args.num_critics)):
@@ -151,7 +162,7 @@ def main() -> None:
             _derive(rec)
             summary["tasks"][task] = rec
     for task in args.tasks:
-        tcfg = dataclasses.replace(cfg, env=f"kinetix/{task}")
+        tcfg = dataclasses.replace(cfg, env=registry.task_env(task))
         noise = f"_noise{cfg.env_action_noise:g}" if cfg.env_action_noise else ""
         runs = Path(args.runs) / (args.preset + noise) / task.replace("/", "_")
         results = compare.run_methods(tcfg, args.methods, runs, workers=args.workers, ray_address=args.ray_address,

@@ -38,6 +38,12 @@ def make_env(name: str, action_noise: float = 0.0) -> Env:
     raise ConfigError(f"unknown env {name!r}; use 'toy', 'kinetix/<level>' (e.g. kinetix/l/mjc_swimmer) or 'aloha/transfer_cube'")
 
 
+def task_env(task: str) -> str:
+    """The env name of a benchmark task: a Kinetix level (`l/mjc_swimmer`) gets its `kinetix/`
+    prefix; any other registered name (`aloha/transfer_cube`, `toy`, `host/...`) is kept."""
+    return task if task == "toy" or task.startswith(("kinetix/", "aloha/", "host/")) else f"kinetix/{task}"
+
+
 def shipped_policy_name(env_name: str) -> str:
     """File name of the base policy shipped for an env."""
     return env_name.replace("kinetix/", "kinetix_").replace("aloha/", "aloha_").replace("/", "_").replace(".json", "") + ".msgpack"

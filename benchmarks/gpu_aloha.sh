@@ -1,0 +1,39 @@
+#!/usr/bin/env bash
+# AlohaTransferCube with the paper's preset (paper_aloha: pixel SAC, 10 critics, UTD 25, H 50 / e 25,
+# d = 20, d_rl = 10) on one GPU machine: scripted demonstrations, BC of the image base policy, its
+# table at d = 0, 10, 20, then the six noise-space methods x three seeds (residual RL runs in the
+# jitted simulator only, not on the MuJoCo host engine).
+#
+#   bash benchmarks/gpu_aloha.sh                     # jax[cuda12]==0.9.0 and the aloha extra installed
+#   EPISODES=4 BC_EPOCHS=1 ENV_STEPS=600 EVAL_EPISODES=1 UTD=1 CRITICS=2 WARMUP=4 OUT=/tmp/aloha_try RUNS=/tmp/aloha_try/runs \
+#     bash benchmarks/gpu_aloha.sh                   # a tiny CPU try
+#
+# MuJoCo steps on the CPU cores (one process per method, WORKERS at once); the SAC updates and the
+# policies run on the GPU. Runs resume (RUNS/...); results go to OUT (base/ and finetune/).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PY:-python}
+OUT=${OUT:-results/aloha}
+RUNS=${RUNS:-runs/bench_aloha}
+EPISODES=${EPISODES:-60}
+BC_EPOCHS=${BC_EPOCHS:-30}
+ENV_STEPS=${ENV_STEPS:-50000}
+EVAL_EPISODES=${EVAL_EPISODES:-50}
+WORKERS=${WORKERS:-6}
+DEMOS=$RUNS/demos_scripted
+POLICY=$RUNS/aloha_base.msgpack
+extra=()
+[[ -n "${UTD:-}" ]] && extra+=(--utd "$UTD")
+[[ -n "${CRITICS:-}" ]] && extra+=(--num-critics "$CRITICS")
+export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-$HOME/.cache/arli-jax}
+"$PY" -c "import jax; print('devices:', jax.devices())"
+mkdir -p "$OUT" "$RUNS"
+[[ -f "$DEMOS/meta/info.json" ]] || "$PY" benchmarks/aloha_demos.py --episodes "$EPISODES" --root "$DEMOS" --stats "$OUT/demos_stats_gpu.json"
+[[ -f "$POLICY" ]] || arli train-base --env aloha/transfer_cube --demos "$DEMOS" --out "$POLICY" --epochs "$BC_EPOCHS"
+"$PY" benchmarks/kinetix_base.py --levels aloha/transfer_cube --preset paper_aloha --base-policy "$POLICY" \
+  --delays 0 10 20 --episodes "$EVAL_EPISODES" --out "$OUT/base"
+"$PY" benchmarks/kinetix_finetune.py --preset paper_aloha --tasks aloha/transfer_cube --base-policy "$POLICY" \
+  --methods dsrl dsrl_rtc arli_actions arli_state arli arli_rtc --env-steps "$ENV_STEPS" --eval-every $((ENV_STEPS / 5)) \
+  --seeds 0 1 2 --workers "$WORKERS" --runs "$RUNS" --out "$OUT/finetune" "${extra[@]}" \
+  ${WARMUP:+--warmup-transitions "$WARMUP"} ${EVAL_EPISODES:+--eval-episodes "$EVAL_EPISODES"}
+echo "results in $OUT"
