@@ -5,8 +5,8 @@
 # jitted simulator only, not on the MuJoCo host engine).
 #
 #   bash benchmarks/gpu_aloha.sh                     # jax[cuda12]==0.9.0 and the aloha extra installed
-#   EPISODES=4 BC_EPOCHS=1 ENV_STEPS=600 EVAL_EPISODES=1 UTD=1 CRITICS=2 WARMUP=4 OUT=/tmp/aloha_try RUNS=/tmp/aloha_try/runs \
-#     bash benchmarks/gpu_aloha.sh                   # a tiny CPU try
+#   EPISODES=2 BC_EPOCHS=1 ENV_STEPS=300 EVAL_EPISODES=1 UTD=1 CRITICS=2 WARMUP=4 METHODS=arli_rtc SEEDS=0 WORKERS=1 \
+#     OUT=/tmp/aloha_try RUNS=/tmp/aloha_try/runs bash benchmarks/gpu_aloha.sh      # a tiny CPU try
 #
 # MuJoCo steps on the CPU cores (one process per method, WORKERS at once); the SAC updates and the
 # policies run on the GPU. Runs resume (RUNS/...); results go to OUT (base/ and finetune/).
@@ -20,6 +20,8 @@ BC_EPOCHS=${BC_EPOCHS:-30}
 ENV_STEPS=${ENV_STEPS:-50000}
 EVAL_EPISODES=${EVAL_EPISODES:-50}
 WORKERS=${WORKERS:-6}
+METHODS=${METHODS:-dsrl dsrl_rtc arli_actions arli_state arli arli_rtc}
+SEEDS=${SEEDS:-0 1 2}
 DEMOS=$RUNS/demos_scripted
 POLICY=$RUNS/aloha_base.msgpack
 extra=()
@@ -33,7 +35,7 @@ mkdir -p "$OUT" "$RUNS"
 "$PY" benchmarks/kinetix_base.py --levels aloha/transfer_cube --preset paper_aloha --base-policy "$POLICY" \
   --delays 0 10 20 --episodes "$EVAL_EPISODES" --out "$OUT/base"
 "$PY" benchmarks/kinetix_finetune.py --preset paper_aloha --tasks aloha/transfer_cube --base-policy "$POLICY" \
-  --methods dsrl dsrl_rtc arli_actions arli_state arli arli_rtc --env-steps "$ENV_STEPS" --eval-every $((ENV_STEPS / 5)) \
-  --seeds 0 1 2 --workers "$WORKERS" --runs "$RUNS" --out "$OUT/finetune" "${extra[@]}" \
+  --methods $METHODS --env-steps "$ENV_STEPS" --eval-every $((ENV_STEPS / 5)) \
+  --seeds $SEEDS --workers "$WORKERS" --runs "$RUNS" --out "$OUT/finetune" "${extra[@]}" \
   ${WARMUP:+--warmup-transitions "$WARMUP"} ${EVAL_EPISODES:+--eval-episodes "$EVAL_EPISODES"}
 echo "results in $OUT"

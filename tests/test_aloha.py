@@ -202,15 +202,9 @@ def test_dataset_round_trip(env, plan, tmp_path):
     pytest.importorskip("pyarrow")
     from arli.pretrain import aloha_dataset as D
 
-    actions, _ = plan
-    records = []
-    for seed, n in ((0, 12), (5, 7)):
-        ep = aloha_script.replay(env, seed, actions[:n])
-        images = np.stack([env.render(aloha.AlohaObs(state=s, qpos=q)) for s, q in zip(ep.state, ep.qpos)])
-        records.append(D.EpisodeRecord(images=images, state=ep.state, env_state=ep.qpos[:, 16:23].astype(np.float32),
-                                       action=ep.action, reward=ep.reward, success=ep.success, seed=seed))
     root = tmp_path / "demos"
-    info = D.write_dataset(root, records, data_files_size_in_mb=1)
+    records = write_tiny_demos(env, plan, root)
+    info = json.loads((root / "meta" / "info.json").read_text())
     data = D.load_dataset(root)
     assert info["total_frames"] == 19 and info["total_episodes"] == 2 and info["fps"] == 50
     np.testing.assert_array_equal(data["episode_index"], [0] * 12 + [1] * 7)
