@@ -38,13 +38,15 @@ def test_host_loop_reproduces_the_jitted_loop(tmp_path, method="arli_rtc"):
 
 def test_host_run_resumes_with_new_episodes(tmp_path):
     """A host run's checkpoint holds no episodes: a resumed run goes on from its step count and
-    buffer and starts new episodes; its budget is reached."""
+    buffer and starts new episodes; its budget is reached, and its last evaluation replays exactly."""
     cfg = small("host/toy", method="arli")
     train.finetune(dataclasses.replace(cfg, env_steps=192), tmp_path, progress=False)
     summary = train.finetune(cfg, tmp_path, resume=True, progress=False)
     rows = checkpoint.read_jsonl(tmp_path / "metrics.jsonl")
     assert summary["env_steps"] >= 320 and rows[-1]["env_steps_mean"] >= 320
     assert [r["iteration"] for r in rows] == sorted({r["iteration"] for r in rows})
+    again = train.evaluate_run(tmp_path, 0, reproduce=True)  # the last evaluation, replayed from the checkpoint
+    assert again["eval/success"] == rows[-1]["eval/success"]
 
 
 def test_base_success_by_delay_on_the_host_equals_the_jitted_table():

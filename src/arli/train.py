@@ -199,6 +199,17 @@ def _block_fns(env: Env, spec: sim.RolloutSpec, num_updates: int, eval_episodes:
     return warm_j, train_j, eval_j
 
 
+def block_programs(env: Env, spec: sim.RolloutSpec, policy: flow.FlowPolicy, num_envs: int, num_updates: int,
+                   eval_episodes: int, seeds: jax.Array, rtc_scale: jax.Array):
+    """The loop's (warm-up, training, evaluation) programs: jitted (`_block_fns`), or for a host env
+    the same three run by the host engine's step clocks (`arli.rollout.host`)."""
+    if is_host(env):
+        from arli.rollout.host import HostPrograms
+
+        return HostPrograms(env, spec, policy, num_envs, num_updates, eval_episodes, seeds, rtc_scale).programs()
+    return _block_fns(env, spec, num_updates, eval_episodes)
+
+
 def start_mode(spec: sim.RolloutSpec) -> sim.ActMode:
     """How the base policy acts in the data a run starts from, which is how its base success is
     measured: DSRL/ARLI warm up with `dsrl.sample_warmup_noise` (N(0, sigma^2), clipped into
@@ -363,13 +374,8 @@ def finetune_batch(cfgs, run_dirs, resume: bool = False, progress: bool = True) 
     S = len(cfg.seeds)
     runs = [_Run(c, Path(d), slice(i * S, (i + 1) * S)) for i, (c, d) in enumerate(zip(cfgs, run_dirs))]
     num_updates = sac_config(cfg).utd * cfg.num_envs * spec.transitions_per_cycle
-    if is_host(env):  # the same three programs, run by the host engine's step clocks
-        from arli.rollout.host import HostPrograms
-
-        warm_j, train_j, eval_j = HostPrograms(env, spec, policy, cfg.num_envs, num_updates, cfg.eval_episodes,
-                                               seeds, rtc_scale).programs()
-    else:
-        warm_j, train_j, eval_j = _block_fns(env, spec, num_updates, cfg.eval_episodes)
+    warm_j, train_j, eval_j = block_programs(env, spec, policy, cfg.num_envs, num_updates, cfg.eval_episodes, seeds,
+                                             rtc_scale)
     eval_key = lambda i: _eval_keys(seeds, i)
     digest = base_policy_digest(cfg)
     template = jax.vmap(lambda s: init_state(cfg, env, spec, s))(seeds)
@@ -543,7 +549,7 @@ def evaluate_run(run_dir: str | Path, episodes: int, reproduce: bool = False) ->
         keys = _eval_keys(seeds, meta["iteration"])
     else:
         keys = jax.vmap(lambda s: jax.random.fold_in(jax.random.PRNGKey(s), 12345))(seeds)
-    _, _, eval_j = _block_fns(env, spec, 1, episodes)
+    _, _, eval_j = block_programs(env, spec, policy, cfg.num_envs, 1, episodes, seeds, rtc_scale)
     trained = np.asarray(eval_j(policy, ts.agent, keys, rtc_scale, "mean"))
     sampled = np.asarray(eval_j(policy, ts.agent, keys, rtc_scale, "policy"))
     base = np.asarray(eval_j(policy, ts.agent, keys, rtc_scale, start_mode(spec)))
