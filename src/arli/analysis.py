@@ -93,23 +93,21 @@ def held_out_episodes(env, spec, policy, agent: sac.SACAgent, seed: int, per_kin
                       ) -> list[dict]:
     """Up to `per_kind` successful and `per_kind` failed episodes of the final pi_rl (sampled noise),
     each with its inference steps' RL states, from keys of their own."""
-    from arli.runtime.engine import Engine, StepClock
+    from arli.runtime.engine import Engine, cycles
     from arli.runtime.protocol import FlowBackend
 
     key = jax.random.fold_in(jax.random.PRNGKey(seed), 0xA11A)  # no training or evaluation key derives from this
-    engine = Engine(spec, FlowBackend(policy), agent, act_mode="policy")
-    clock = StepClock(env, engine, jax.random.fold_in(key, 0))
     found: dict[bool, list[dict]] = {True: [], False: []}
-    states, ep, i = [], 0, 0
-    while ep < max_episodes and min(len(found[True]), len(found[False])) < per_kind:
-        out = clock.cycle(jax.random.fold_in(key, i + 1))
-        i += 1
+    states, ep = [], 0
+    for out in cycles(env, Engine(spec, FlowBackend(policy), agent, act_mode="policy"), key):
         if out.transition is not None:
             states.append(np.asarray(out.transition["obs"]))
         if out.episode_over:
             if states and len(found[out.success]) < per_kind:
                 found[out.success].append({"episode": ep, "success": bool(out.success), "states": np.stack(states)})
             states, ep = [], ep + 1
+            if ep >= max_episodes or min(len(found[True]), len(found[False])) >= per_kind:
+                break
     return found[True] + found[False]
 
 

@@ -15,22 +15,21 @@ from arli.config import ConfigError
 
 def record(env, spec, policy, agent, act_mode: str, key: jax.Array, episodes: int) -> tuple[list[list[np.ndarray]], list[bool]]:
     """Frames of `episodes` episodes (from the reset on) and whether each succeeded."""
-    from arli.runtime.engine import Engine, StepClock
+    from arli.runtime.engine import Engine, cycles
     from arli.runtime.protocol import FlowBackend
 
     if not hasattr(env, "frame"):
         raise ConfigError(f"{type(env).__name__} cannot draw its states (no `frame`); videos need Kinetix or Aloha")
     frames: list[list[np.ndarray]] = [[]]
-    clock = StepClock(env, Engine(spec, FlowBackend(policy), agent, act_mode), jax.random.fold_in(key, 0),
-                      on_step=lambda state: frames[-1].append(np.asarray(env.frame(state))))
-    successes, i = [], 0
-    while len(successes) < episodes:
-        out = clock.cycle(jax.random.fold_in(key, i + 1))
-        i += 1
+    successes: list[bool] = []
+    for out in cycles(env, Engine(spec, FlowBackend(policy), agent, act_mode), key,
+                      on_step=lambda state: frames[-1].append(np.asarray(env.frame(state)))):
         if out.episode_over:
             successes.append(bool(out.success))
             frames[-1], first = frames[-1][:-1], frames[-1][-1:]  # the reset's frame opens the next episode
             frames.append(first)
+            if len(successes) == episodes:
+                break
     return frames[:episodes], successes
 
 

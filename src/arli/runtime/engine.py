@@ -371,3 +371,14 @@ class StepClock:
     @property
     def spec_gamma(self) -> float:
         return self.engine.spec.gamma
+
+
+def cycles(env: Env, engine: Engine, key: jax.Array, on_step: Callable[[Any], None] | None = None):
+    """Endless decision cycles of one step clock over `env`, episodes reset as they end: yields each
+    cycle's `CycleOut`. The first episode starts from `fold_in(key, 0)` and cycle i (from 1) uses
+    `fold_in(key, i)` (held-out episodes and videos: keys no training or evaluation uses)."""
+    clock = StepClock(env, engine, jax.random.fold_in(key, 0), on_step=on_step)
+    i = 0
+    while True:
+        i += 1
+        yield clock.cycle(jax.random.fold_in(key, i))
