@@ -34,6 +34,8 @@ mkdir -p "$OUT" "$RUNS"
 [[ -f "$POLICY" ]] || arli train-base --env aloha/transfer_cube --demos "$DEMOS" --out "$POLICY" --epochs "$BC_EPOCHS"
 "$PY" benchmarks/kinetix_base.py --levels aloha/transfer_cube --preset paper_aloha --base-policy "$POLICY" \
   --delays 0 10 20 --episodes "$EVAL_EPISODES" --out "$OUT/base"
+"$PY" -c "import sys; from arli.pretrain import aloha; print(open(aloha.write_card(sys.argv[1], sys.argv[2])).read())" \
+  "$POLICY" "$OUT/base/summary.json"
 "$PY" benchmarks/kinetix_finetune.py --preset paper_aloha --tasks aloha/transfer_cube --base-policy "$POLICY" \
   --methods $METHODS --env-steps "$ENV_STEPS" --eval-every $((ENV_STEPS / 5)) \
   --seeds $SEEDS --workers "$WORKERS" --runs "$RUNS" --out "$OUT/finetune" "${extra[@]}" \

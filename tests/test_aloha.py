@@ -331,3 +331,13 @@ def test_pixel_finetune_smoke_on_aloha(env, plan, tmp_path):
     assert (tmp_path / "run" / "checkpoint.msgpack").exists()
     agent = train.init_state(run, env, train.rollout_spec(run), np.int32(0)).agent
     assert agent.config.image_offsets == (0, env.view_dim + 2 * 14) and agent.actor.trunk is not None
+
+
+def test_model_card_gives_each_noise_table():
+    from arli.pretrain import aloha as A
+
+    table = {"0": {"async": 0.9, "rtc": 0.9, "sync": 0.9}, "20": {"async": 0.2, "rtc": 0.5, "sync": 0.0}}
+    card = A.model_card({"demo_episodes": 60, "demo_samples": 12840, "bc": {"H": 50}, "bc_loss": [1.0, 0.5]},
+                        {"episodes": 50, "preset": "cpu_aloha", "e": 25, "H": 50, "first_chunk": "hold",
+                         "by_noise": {"repeated": table, "full": table}})
+    assert card.count("| 20 | 0.200 | 0.500 | 0.000 |") == 2 and "60 scripted episodes" in card and "loss 0.5" in card

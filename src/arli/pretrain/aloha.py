@@ -89,3 +89,39 @@ def train_base(demos: str | Path, config: AlohaBCConfig = AlohaBCConfig(), progr
             "demo_samples": int(data["obs"].shape[0]), "bc_loss": [float(x) for x in losses],
             "bc": dataclasses.asdict(config), "wall_s": time.time() - t0}
     return policy, meta
+
+
+def model_card(meta: dict, base: dict) -> str:
+    """A markdown model card: demonstrations, BC, and the success tables of a base-table record
+    (`benchmarks/kinetix_base.py`'s entry for aloha/transfer_cube: one table per noise)."""
+    from arli.pretrain.kinetix import success_rows
+
+    bc = meta.get("bc", {})
+    tables = "\n\n".join(f"Noise {name}:\n\n| d | async | async + RTC | sync |\n|---|---|---|---|\n{success_rows(t)}"
+                         for name, t in base["by_noise"].items())
+    return f"""# Base policy for aloha/transfer_cube
+
+- Demonstrations: {meta.get('demo_episodes')} scripted episodes (ACT's waypoint script as joint targets),
+  {meta.get('demo_samples')} chunks of H = {bc.get('H')} joint targets, the positions past an episode's end masked.
+- Policy: image flow policy; `encode` = CNN ({bc.get('cnn_layers')} x {bc.get('cnn_filters')} filters, 64x64 `top` image)
+  with the joint state, {bc.get('depth')} x {bc.get('hidden')} MLP; `denoise` = flow expert, {bc.get('num_steps')} Euler steps.
+- BC: {bc.get('epochs')} epochs, batch {bc.get('batch_size')}, lr {bc.get('lr')}; final loss {float(np.round(meta.get('bc_loss', [np.nan])[-1], 4))}.
+- Success over {base.get('episodes')} episodes per cell under the conditions finetuning starts from
+  (preset `{base.get('preset')}`, e = {base.get('e')}, H = {base.get('H')}, first chunk `{base.get('first_chunk')}`):
+
+{tables}
+"""
+
+
+def write_card(policy_path: str | Path, base_summary: str | Path) -> Path:
+    """`<policy>.md` beside a policy file, from its metadata and its entry in a base-table summary."""
+    import json
+
+    from arli.checkpoint import atomic_write_bytes
+
+    _, meta = flow.load_policy(policy_path)
+    summary = json.loads(Path(base_summary).read_text())
+    card = model_card(meta, {**summary, **summary["levels"]["aloha/transfer_cube"]})
+    out = Path(policy_path).with_suffix(".md")
+    atomic_write_bytes(out, card.encode())
+    return out

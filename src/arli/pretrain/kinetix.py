@@ -273,6 +273,12 @@ def pretrain(cfg: PretrainConfig) -> Path:
     return policy_path
 
 
+def success_rows(success_by_delay: dict) -> str:
+    """The rows `| d | async | async + RTC | sync |` of a base table (`compare.base_success_by_delay`)."""
+    return "\n".join(f"| {d} | {r['async']:.3f} | {r['rtc']:.3f} | {r['sync']:.3f} |"
+                     for d, r in sorted(success_by_delay.items(), key=lambda x: int(x[0])))
+
+
 def model_card(policy_path: Path, success_by_delay: dict, episodes: int, cfg: PretrainConfig | None = None,
                conditions: dict | None = None) -> str:
     """A short markdown model card: how the policy was trained, data size, success at d = 0..4."""
@@ -284,9 +290,7 @@ def model_card(policy_path: Path, success_by_delay: dict, episodes: int, cfg: Pr
                  f"{cfg.expert_start_solutions} open-loop\n  solutions found by random shooting (`arli.pretrain.search`).")
     init = meta.get("expert_init")
     cont = f" (the first {init['env_steps']} those of {init['path']}, trained on)" if init else ""
-    rows = "\n".join(
-        f"| {d} | {r['async']:.3f} | {r['rtc']:.3f} | {r['sync']:.3f} |" for d, r in sorted(success_by_delay.items(), key=lambda x: int(x[0]))
-    )
+    rows = success_rows(success_by_delay)
     return f"""# Base policy for {meta.get('env')}
 
 - Expert: PPO (2x256 tanh MLPs, dense distance reward on at scale {meta.get('expert_dense_scale') or "0.1 (the level's)"}),
