@@ -14,7 +14,7 @@ from arli.envs import registry
 from arli.policies import flow
 from arli.presets import FinetuneConfig
 from arli.pretrain import demos, ppo
-from arli.pretrain.kinetix import PretrainConfig, model_card, pretrain
+from arli.pretrain.kinetix import PretrainConfig, model_card, pretrain, pretrain_auto
 
 
 def _tiny(tmp_path) -> PretrainConfig:
@@ -81,8 +81,18 @@ def test_an_expert_that_solves_nothing_stops_the_pipeline_with_the_next_recipe(t
         pretrain(cfg)
     out = tmp_path / "l_mjc_swimmer_k4"
     assert (out / "expert.msgpack").exists() and not (out / "demos.npz").exists()
-    with pytest.raises(StageFailed, match="--expert-start-solutions 8"):  # the walker's recipe did not do it either
-        pretrain(dataclasses.replace(cfg, expert_dense_scale=1.0, work_dir=str(tmp_path / "dense")))
+    # --recipe auto: the plain expert (kept) fails, then the walker's recipe, then start states
+    # (their shooting solutions given here, which the recipe reads instead of searching)
+    start = tmp_path / "l_mjc_swimmer_k4_dense1_start8"
+    start.mkdir()
+    np.savez(start / "shooting.npz", actions=np.zeros((1, 256, 6), np.float32), lengths=np.array([12]))
+    capsys.readouterr()
+    with pytest.raises(StageFailed, match="start states did not help"):
+        pretrain_auto(cfg)
+    said = capsys.readouterr().out
+    assert "recipe 1/3 failed" in said and "--expert-dense-scale 1.0 --expert-start-solutions 8" in said, said
+    for name in ("l_mjc_swimmer_k4", "l_mjc_swimmer_k4_dense1", "l_mjc_swimmer_k4_dense1_start8"):
+        assert (tmp_path / name / "expert.msgpack").exists() and not (tmp_path / name / "demos.npz").exists(), name
     with pytest.raises(SystemExit) as code:
         cli.main(["pretrain", "kinetix/l/mjc_swimmer", "--work-dir", str(tmp_path), "--ppo.num-envs", "4",
                   "--ppo.num-steps", "8", "--ppo.num-minibatches", "2", "--ppo.update-epochs", "1",

@@ -287,6 +287,10 @@ class PretrainArgs:
     """Copy the policy and its model card into the package's shipped assets."""
     delay_episodes: int = 512
     """Episodes per delay and execution mode for the model card."""
+    recipe: Literal["given", "auto"] = "given"
+    """given: the expert recipe the flags set; auto: the recipes of the decision table in turn
+    (plain, dense scale 1.0, start states from random shooting), each in its own stage folder,
+    until the expert solves episodes."""
 
 
 def _pretrain_args(args: list[str]) -> PretrainArgs:
@@ -308,7 +312,7 @@ def _pretrain(args: list[str]) -> None:
     from arli.pretrain.kinetix import finish
 
     a = _pretrain_args(args)
-    finish(a.config, ship=a.ship, delay_episodes=a.delay_episodes)
+    finish(a.config, ship=a.ship, delay_episodes=a.delay_episodes, auto=a.recipe == "auto")
 
 
 COMMANDS = {

@@ -202,6 +202,29 @@ def recipe_hint(cfg: PretrainConfig, log: list[dict]) -> str:
     return "its progress stalls: rerun with --expert-dense-scale 1.0 --expert-start-solutions 8 (start states from random shooting)"
 
 
+AUTO_RECIPES: tuple[dict, ...] = ({}, {"expert_dense_scale": 1.0}, {"expert_dense_scale": 1.0, "expert_start_solutions": 8})
+"""The recipes of `RECIPES` in the order `--recipe auto` tries them."""
+
+
+def pretrain_auto(cfg: PretrainConfig) -> tuple[Path, PretrainConfig]:
+    """`arli pretrain --recipe auto`: the recipes of `RECIPES` in order, from the first one at least as
+    strong as `cfg`'s, each in its own stage folder, until one's expert solves episodes. A stage-1
+    failure moves on to the next recipe; any other failure, or the last recipe's, stops the
+    pipeline with its message. Returns the base policy's path and the config that made it."""
+    own = {"expert_dense_scale": cfg.expert_dense_scale, "expert_start_solutions": cfg.expert_start_solutions}
+    start = max(i for i, r in enumerate(AUTO_RECIPES) if all(own[k] == v for k, v in r.items()))
+    for i, recipe in enumerate(AUTO_RECIPES[start:], start):
+        c = dataclasses.replace(cfg, **recipe)
+        try:
+            return pretrain(c), c
+        except StageFailed as err:
+            if not str(err).startswith("stage 1/3") or i == len(AUTO_RECIPES) - 1:
+                raise
+            flags = " ".join(f"--{k.replace('_', '-')} {v}" for k, v in AUTO_RECIPES[i + 1].items())
+            print(f"recipe {i + 1}/{len(AUTO_RECIPES)} failed ({err}); --recipe auto goes on with {flags}", flush=True)
+    raise AssertionError("unreachable")
+
+
 def pretrain(cfg: PretrainConfig) -> Path:
     """Run (or continue) the pipeline; returns the path of the BC base policy."""
     out = _level_dir(cfg)
@@ -311,8 +334,9 @@ def model_card(policy_path: Path, success_by_delay: dict, episodes: int, cfg: Pr
 """
 
 
-def finish(cfg: PretrainConfig, ship: bool = False, delay_episodes: int = 512) -> Path:
-    """Pipeline, then the base policy's success at d = 0..4 (model card), optionally shipped."""
+def finish(cfg: PretrainConfig, ship: bool = False, delay_episodes: int = 512, auto: bool = False) -> Path:
+    """Pipeline (`auto`: the recipes of `RECIPES` in turn, `pretrain_auto`), then the base policy's
+    success at d = 0..4 (model card), optionally shipped."""
     import shutil
     from importlib import resources
 
@@ -320,7 +344,7 @@ def finish(cfg: PretrainConfig, ship: bool = False, delay_episodes: int = 512) -
     from arli.experiments.compare import base_success_by_delay
     from arli.envs.registry import shipped_policy_name
 
-    policy_path = pretrain(cfg)
+    policy_path, cfg = pretrain_auto(cfg) if auto else (pretrain(cfg), cfg)
     env_name = f"kinetix/{cfg.level}"
     # the conditions a `cpu_kinetix` finetuning run starts from: env noise, warm-up noise, first chunk
     fc = dataclasses.replace(presets.get_preset("cpu_kinetix"), env=env_name, base_policy=str(policy_path), method="dsrl")
