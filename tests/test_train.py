@@ -61,6 +61,26 @@ def test_resume_with_other_config_is_refused(tmp_path):
         train.finetune(dataclasses.replace(cfg, gamma=0.9), tmp_path / "run", resume=True, progress=False)
 
 
+def test_a_checkpoint_from_before_a_config_field_was_added_still_loads(tmp_path):
+    """A saved config that lacks fields a later version added (at their defaults) matches; one whose
+    value differs is still refused."""
+    import json
+
+    from flax import serialization
+
+    tree = {"x": np.arange(3.0)}
+    checkpoint.save(tmp_path / "c.msgpack", tree, {"iteration": 1}, config=CFG)
+    payload = serialization.msgpack_restore((tmp_path / "c.msgpack").read_bytes())
+    old = json.loads(payload["config"])
+    del old["keep_checkpoints"], old["sac"]["random_shift"], old["sac"]["image_offsets"]  # fields added later
+    payload["config"] = json.dumps(old)
+    (tmp_path / "c.msgpack").write_bytes(serialization.msgpack_serialize(payload))
+    got, meta = checkpoint.load(tmp_path / "c.msgpack", tree, config=CFG)
+    assert meta["iteration"] == 1 and np.array_equal(got["x"], tree["x"])
+    with pytest.raises(ValueError, match="fields differ: sac"):
+        checkpoint.load(tmp_path / "c.msgpack", tree, config=dataclasses.replace(CFG, sac=dataclasses.replace(CFG.sac, random_shift=2)))
+
+
 def test_checkpoints_hold_only_the_filled_replay_rows(tmp_path):
     cfg = dataclasses.replace(CFG, env_steps=240, eval_every=160, buffer_capacity=1000)
     train.finetune(cfg, tmp_path / "run", progress=False)

@@ -118,6 +118,22 @@ def read_meta(path: str | Path) -> dict:
         return {}  # `load` reports what is wrong with the file
 
 
+def _defaults(config: Any) -> dict:
+    """The default values of a config's dataclass, as saved (empty if it has required fields)."""
+    try:
+        return json.loads(json.dumps(dataclasses.asdict(type(config)()), default=json_default))
+    except TypeError:
+        return {}
+
+
+def _fill_missing(saved: Any, defaults: Any) -> Any:
+    """A saved config with the fields it lacks (added by a later version) at their defaults, nested
+    configs included, so that a run can be resumed after an upgrade that only added fields."""
+    if not isinstance(saved, dict) or not isinstance(defaults, dict):
+        return saved
+    return {**defaults, **{k: _fill_missing(v, defaults.get(k)) for k, v in saved.items()}}
+
+
 def load(path: str | Path, template: Any, config: Any = None, may_differ: tuple[str, ...] = (),
          from_meta: bool = False) -> tuple[Any, dict]:
     """Restore a pytree saved by `save` into the structure of `template`; checks shapes and config
@@ -138,8 +154,8 @@ def load(path: str | Path, template: Any, config: Any = None, may_differ: tuple[
     if not {"meta", "config", "leaves"} <= set(payload) or not isinstance(payload["leaves"], dict):
         raise ValueError(f"{path} is an incomplete arli checkpoint; {fix}")
     if config is not None:
-        saved = json.loads(payload["config"])
         now = json.loads(json.dumps(dataclasses.asdict(config), default=json_default))
+        saved = _fill_missing(json.loads(payload["config"]), _defaults(config))
         if saved != now:
             diff = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k) and k not in may_differ)
             if diff:
