@@ -22,7 +22,6 @@ first; then the state vector), of size `view_dim`, and is finetuned by pixel SAC
 from __future__ import annotations
 
 import dataclasses
-import functools
 from typing import Any, ClassVar, Protocol
 
 import jax
@@ -94,11 +93,6 @@ def view_image_shape(env) -> tuple[int, int, int] | None:
     return tuple(env.image_shape) if hasattr(env, "view") and hasattr(env, "image_shape") else None
 
 
-@functools.lru_cache(maxsize=8)
-def _jitted(env) -> tuple[Any, Any, Any]:
-    return jax.jit(env.reset), jax.jit(env.step), jax.jit(env.hold_action)
-
-
 @dataclasses.dataclass(frozen=True)
 class HostEnv(Wrapper):
     """A pure-JAX env run as a host env (`host/<name>` in the registry): its jitted methods called one
@@ -108,11 +102,16 @@ class HostEnv(Wrapper):
     env: Env
     host: ClassVar[bool] = True
 
+    def _programs(self):
+        from arli.runtime.engine import env_programs  # the inner env's jitted (step, reset, hold_action)
+
+        return env_programs(self.env)
+
     def reset(self, key):
-        return _jitted(self.env)[0](key)
+        return self._programs()[1](key)
 
     def step(self, state, action, key):
-        return _jitted(self.env)[1](state, action, key)
+        return self._programs()[0](state, action, key)
 
     def hold_action(self, state):
-        return _jitted(self.env)[2](state)
+        return self._programs()[2](state)

@@ -15,10 +15,10 @@ def make_env(name: str, action_noise: float = 0.0) -> Env:
     on the host engine too (`arli.envs.base.HostEnv`). `action_noise` is the std of Gaussian noise
     a Kinetix level adds to every action (the RTC benchmark's 0.1)."""
     if name.startswith("host/"):
-        from arli.envs.base import HostEnv
+        from arli.envs.base import HostEnv, is_host
 
         inner = make_env(name.removeprefix("host/"), action_noise)
-        return inner if getattr(inner, "host", False) else HostEnv(inner)
+        return inner if is_host(inner) else HostEnv(inner)
     if action_noise and not name.startswith("kinetix/"):
         raise ConfigError(f"env_action_noise applies to Kinetix levels, not to {name!r}; leave it at 0")
     if name == "toy":

@@ -73,7 +73,7 @@ class HostPrograms:
         rng, keys = self._keys(ts)
         keys = np.asarray(keys)
         R, N = len(self.seeds), self.N
-        trans = jax.tree_util.tree_map(np.zeros_like, jax.tree_util.tree_map(lambda x: np.asarray(x[:, :N]), ts.buffer.data))
+        trans = jax.tree_util.tree_map(lambda x: np.zeros((R, N) + x.shape[2:], x.dtype), ts.buffer.data)  # shapes only
         valid = np.zeros((R, N), bool)
         stats = {"env_steps": np.zeros((R, N), np.int32), "episodes": np.zeros((R, N), bool),
                  "successes": np.zeros((R, N), bool)}

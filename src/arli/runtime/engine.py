@@ -37,7 +37,7 @@ import numpy as np
 from arli import schedule
 from arli.agents import dsrl, sac
 from arli.config import ConfigError
-from arli.envs.base import Env
+from arli.envs.base import Env, is_host
 from arli.policies import rtc
 from arli.rollout import simulate as sim
 from arli.runtime.protocol import BasePolicy
@@ -264,7 +264,7 @@ class CycleOut:
 def env_programs(env: Env) -> tuple[Callable, Callable, Callable]:
     """Jitted (step, reset, hold_action) of an env, compiled once per env (envs are hashable); a
     host env (`env.host`, e.g. MuJoCo) keeps its own methods."""
-    if getattr(env, "host", False):
+    if is_host(env):
         return env.step, env.reset, env.hold_action
     return jax.jit(env.step), jax.jit(env.reset), jax.jit(env.hold_action)
 
