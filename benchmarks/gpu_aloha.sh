@@ -1,12 +1,14 @@
 #!/usr/bin/env bash
 # AlohaTransferCube with the paper's preset (paper_aloha: pixel SAC, 10 critics, UTD 25, H 50 / e 25,
 # d = 20, d_rl = 10) on one GPU machine: scripted demonstrations, BC of the image base policy, its
-# table at d = 0, 10, 20, then the six noise-space methods x three seeds (residual RL runs in the
-# jitted simulator only, not on the MuJoCo host engine).
+# table at d = 0, 10, 20, then the seven methods x three seeds (the six noise-space methods and
+# residual RL, all on the MuJoCo host engine's step clocks).
 #
 #   bash benchmarks/gpu_aloha.sh                     # jax[cuda12]==0.9.0 and the aloha extra installed
 #   EPISODES=2 BC_EPOCHS=1 ENV_STEPS=300 EVAL_EPISODES=1 UTD=1 CRITICS=2 WARMUP=4 METHODS=arli_rtc SEEDS=0 WORKERS=1 \
 #     OUT=/tmp/aloha_try RUNS=/tmp/aloha_try/runs bash benchmarks/gpu_aloha.sh      # a tiny CPU try
+#   PRESET=cpu_aloha POLICY=src/arli/assets/policies/aloha_transfer_cube.msgpack ENV_STEPS=20000 \
+#     WORKERS=2 bash benchmarks/gpu_aloha.sh          # the CPU preset with the shipped base policy
 #
 # MuJoCo steps on the CPU cores (one process per method, WORKERS at once); the SAC updates and the
 # policies run on the GPU. Runs resume (RUNS/...); results go to OUT (base/ and finetune/).
@@ -20,10 +22,11 @@ BC_EPOCHS=${BC_EPOCHS:-30}
 ENV_STEPS=${ENV_STEPS:-50000}
 EVAL_EPISODES=${EVAL_EPISODES:-50}
 WORKERS=${WORKERS:-6}
-METHODS=${METHODS:-dsrl dsrl_rtc arli_actions arli_state arli arli_rtc}
+PRESET=${PRESET:-paper_aloha}
+METHODS=${METHODS:-dsrl dsrl_rtc arli_actions arli_state arli arli_rtc residual}
 SEEDS=${SEEDS:-0 1 2}
 DEMOS=$RUNS/demos_scripted
-POLICY=$RUNS/aloha_base.msgpack
+POLICY=${POLICY:-$RUNS/aloha_base.msgpack}
 extra=()
 [[ -n "${UTD:-}" ]] && extra+=(--utd "$UTD")
 [[ -n "${CRITICS:-}" ]] && extra+=(--num-critics "$CRITICS")
@@ -32,11 +35,11 @@ export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-$HOME/.cache/arli-
 mkdir -p "$OUT" "$RUNS"
 [[ -f "$DEMOS/meta/info.json" ]] || "$PY" benchmarks/aloha_demos.py --episodes "$EPISODES" --root "$DEMOS" --stats "$OUT/demos_stats_gpu.json"
 [[ -f "$POLICY" ]] || arli train-base --env aloha/transfer_cube --demos "$DEMOS" --out "$POLICY" --epochs "$BC_EPOCHS"
-"$PY" benchmarks/kinetix_base.py --levels aloha/transfer_cube --preset paper_aloha --base-policy "$POLICY" \
+"$PY" benchmarks/kinetix_base.py --levels aloha/transfer_cube --preset "$PRESET" --base-policy "$POLICY" \
   --delays 0 10 20 --episodes "$EVAL_EPISODES" --out "$OUT/base"
 "$PY" -c "import sys; from arli.pretrain import aloha; print(open(aloha.write_card(sys.argv[1], sys.argv[2])).read())" \
   "$POLICY" "$OUT/base/summary.json"
-"$PY" benchmarks/kinetix_finetune.py --preset paper_aloha --tasks aloha/transfer_cube --base-policy "$POLICY" \
+"$PY" benchmarks/kinetix_finetune.py --preset "$PRESET" --tasks aloha/transfer_cube --base-policy "$POLICY" \
   --methods $METHODS --env-steps "$ENV_STEPS" --eval-every $((ENV_STEPS / 5)) \
   --seeds $SEEDS --workers "$WORKERS" --runs "$RUNS" --out "$OUT/finetune" "${extra[@]}" \
   ${WARMUP:+--warmup-transitions "$WARMUP"} ${EVAL_EPISODES:+--eval-episodes "$EVAL_EPISODES"}

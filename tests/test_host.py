@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import pytest
 
 from arli import checkpoint, presets, train
 from arli.envs import registry
@@ -16,10 +17,12 @@ def small(env: str, **kw) -> presets.FinetuneConfig:
                                eval_episodes=4, seeds=(0, 1), **kw)
 
 
-def test_host_loop_reproduces_the_jitted_loop(tmp_path, method="arli_rtc"):
+@pytest.mark.parametrize("method", ["arli_rtc", "residual"])
+def test_host_loop_reproduces_the_jitted_loop(tmp_path, method):
     """`host/toy` (the toy task stepped from Python through the engine's step clocks) against `toy`
     (run_cycle under jit), same config and seeds: the same env steps, episodes, successes and
-    evaluations at every row, and the same SAC losses up to float rounding."""
+    evaluations at every row, and the same SAC losses up to float rounding; residual RL's per-step
+    edits and transitions included."""
     assert isinstance(registry.make_env("host/toy"), HostEnv)
     runs = {}
     for env in ("toy", "host/toy"):

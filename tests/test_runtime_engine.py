@@ -147,8 +147,6 @@ def test_engine_refuses_what_it_cannot_run():
     be = FlowBackend(identity_policy(1, 2, 8))
     with pytest.raises(ConfigError, match="H=8"):
         E.Engine(sim.RolloutSpec(timing=Timing(16, 8, 4, 1)), be)
-    with pytest.raises(ConfigError, match="residual"):
-        E.Engine(sim.RolloutSpec(residual=True), be)
     with pytest.raises(ConfigError, match="trained agent"):
         E.Engine(sim.RolloutSpec(), be, act_mode="policy")
 

@@ -47,6 +47,12 @@ def test_ticks_consumed_and_delays_from_percentiles():
         R.RealtimeConfig(d=2)
 
 
+def test_the_wall_clock_runtime_refuses_residual_rl(backend):
+    """Residual RL edits every tick; the control loop does not call pi_rl per tick, so it is refused."""
+    with pytest.raises(ConfigError, match="residual RL"):
+        R.run(SimulatedRobot(LONG), backend, sim.RolloutSpec(residual=True), R.RealtimeConfig(d=4, d_rl=1))
+
+
 def test_simulated_robot_steps_in_real_time_with_the_latest_command():
     robot = SimulatedRobot(LONG)
     assert isinstance(robot, Robot)

@@ -321,3 +321,20 @@ def test_pixel_sac_learns_an_action_only_the_image_tells():
     trained = err(agent)
     assert untrained > 0.15, untrained
     assert trained < 0.05, (trained, untrained)
+
+
+def test_conv_encoder_strides_its_leading_layers():
+    """`strided` leading stride-2 convolutions: the sizes follow VALID 3x3 arithmetic (64 -> 31 -> 15 ->
+    7 -> 5), one strided layer is the paper's encoder, and a count beyond the layers is refused."""
+    from flax import nnx
+
+    from arli.nn import ConvEncoder
+
+    paper = ConvEncoder((64, 64, 3), 8, rngs=nnx.Rngs(0), filters=4, layers=4)
+    cheap = ConvEncoder((64, 64, 3), 8, rngs=nnx.Rngs(0), filters=4, layers=4, strided=3)
+    assert paper.flat_dim == 25 * 25 * 4 and cheap.flat_dim == 5 * 5 * 4
+    assert [c.strides for c in cheap.convs] == [2, 2, 2, 1]
+    out = cheap(jnp.zeros((2, 3, 64, 64, 3)))
+    assert out.shape == (2, 3, 8)
+    with pytest.raises(ValueError, match="strided=5"):
+        ConvEncoder((64, 64, 3), 8, rngs=nnx.Rngs(0), layers=4, strided=5)

@@ -55,18 +55,22 @@ def count_params(module: nnx.Module) -> int:
 
 
 class ConvEncoder(nnx.Module):
-    """Image encoder: `layers` 3x3 convolutions of `filters` channels (ReLU; the first with stride 2,
-    the rest stride 1, as DrQ's and the paper's pixel SAC), flattened, then a Dense to `out_dim`
-    with LayerNorm and tanh. Images are `[..., H, W, C]` floats in [0, 1]."""
+    """Image encoder: `layers` 3x3 convolutions of `filters` channels (ReLU; the first `strided` with
+    stride 2, the rest stride 1: DrQ's and the paper's pixel SAC have `strided=1`), flattened, then
+    a Dense to `out_dim` with LayerNorm and tanh. Images are `[..., H, W, C]` floats in [0, 1].
+    Each further strided layer divides the later layers' cost by about 4 (a CPU budget's choice)."""
 
     def __init__(self, image_shape: tuple[int, int, int], out_dim: int, *, rngs: nnx.Rngs, filters: int = 32,
-                 layers: int = 4):
+                 layers: int = 4, strided: int = 1):
         h, w, c = image_shape
+        if not 0 <= strided <= layers:
+            raise ValueError(f"strided={strided}: give 0..{layers} (the leading convolutions with stride 2)")
         self.image_shape = tuple(image_shape)
-        self.convs = nnx.List([nnx.Conv(c if i == 0 else filters, filters, (3, 3), strides=2 if i == 0 else 1,
+        self.convs = nnx.List([nnx.Conv(c if i == 0 else filters, filters, (3, 3), strides=2 if i < strided else 1,
                                         padding="VALID", rngs=rngs) for i in range(layers)])
-        h, w = (h - 3) // 2 + 1, (w - 3) // 2 + 1
-        h, w = h - 2 * (layers - 1), w - 2 * (layers - 1)
+        for i in range(layers):
+            s = 2 if i < strided else 1
+            h, w = (h - 3) // s + 1, (w - 3) // s + 1
         if min(h, w) < 1:
             raise ValueError(f"images of shape {image_shape} are too small for {layers} 3x3 convolutions")
         self.flat_dim = h * w * filters
@@ -121,14 +125,15 @@ class PixelTrunk(nnx.Module):
     and intermediate state along channels, joint states and intermediate actions as a vector)."""
 
     def __init__(self, obs_dim: int, image_shape: tuple[int, int, int], offsets: tuple[int, ...], *, rngs: nnx.Rngs,
-                 filters: int = 32, layers: int = 4, features: int = 50):
+                 filters: int = 32, layers: int = 4, features: int = 50, strided: int = 1):
         h, w, c = image_shape
         n = h * w * c
         starts = sorted(offsets)
         if not starts or starts[0] < 0 or starts[-1] + n > obs_dim or any(b < a + n for a, b in zip(starts, starts[1:])):
             raise ValueError(f"image offsets {offsets} of {n}-value images do not fit a {obs_dim}-value state without overlap")
         self.image_shape, self.offsets = (h, w, c), tuple(offsets)
-        self.encoder = ConvEncoder((h, w, c * len(offsets)), features, rngs=rngs, filters=filters, layers=layers)
+        self.encoder = ConvEncoder((h, w, c * len(offsets)), features, rngs=rngs, filters=filters, layers=layers,
+                                   strided=strided)
         self.out_dim = features + obs_dim - n * len(offsets)
 
     def __call__(self, x: jax.Array) -> jax.Array:

@@ -143,6 +143,8 @@ PRESETS: dict[str, FinetuneConfig] = {
     "debug_toy": FinetuneConfig(
         env="toy", timing=Timing(H=8, e=4, d=4, d_rl=1),
         sac=SACConfig(hidden=32, depth=2, num_critics=2, batch_size=32, utd=1),
+        residual_sac=dataclasses.replace(residual.PAPER_KINETIX_RESIDUAL_SAC, hidden=32, depth=2, num_critics=2,
+                                         batch_size=32, utd=1),
         num_envs=2, env_steps=400, warmup_transitions=32, eval_every=160, eval_episodes=8,
         buffer_capacity=1_000, seeds=(0,),
     ),

@@ -100,6 +100,8 @@ class SACConfig:
     """Pixel SAC: number of convolutions (paper: 4; strides 2, 1, 1, 1)."""
     encoder_features: int = 50
     """Pixel SAC: the CNN's output features (Dense, LayerNorm, tanh; DrQ's 50)."""
+    encoder_strided: int = 1
+    """Pixel SAC: leading convolutions with stride 2 (paper: 1)."""
     random_shift: int = 4
     """Pixel SAC: DrQ's random-shift augmentation of every sampled state, in pixels of padding (0: off)."""
 
@@ -170,7 +172,7 @@ def _trunk(obs_dim: int, config: SACConfig, rngs: nnx.Rngs) -> tuple[PixelTrunk 
     if not config.pixels:
         return None, obs_dim
     trunk = PixelTrunk(obs_dim, config.image_shape, config.image_offsets, rngs=rngs, filters=config.encoder_filters,
-                       layers=config.encoder_layers, features=config.encoder_features)
+                       layers=config.encoder_layers, features=config.encoder_features, strided=config.encoder_strided)
     return trunk, trunk.out_dim
 
 
@@ -252,7 +254,8 @@ def _optimizers(config: SACConfig) -> tuple[optax.GradientTransformation, ...]:
 
 
 _ARCH_FIELDS = ("hidden", "depth", "num_critics", "critic_layer_norm", "actor_zero_last", "critic_scores",
-                "image_shape", "image_offsets", "encoder_filters", "encoder_layers", "encoder_features")
+                "image_shape", "image_offsets", "encoder_filters", "encoder_layers", "encoder_features",
+                "encoder_strided")
 
 
 @functools.partial(jax.jit, static_argnames=("arch", "obs_dim", "act_dim"))

@@ -67,6 +67,8 @@ class FlowPolicyConfig:
     """3x3 convolutions of the image backbone."""
     cnn_features: int = 64
     """Size of the image backbone's feature vector."""
+    cnn_strided: int = 1
+    """Leading convolutions of the image backbone with stride 2 (the rest stride 1)."""
 
     def __post_init__(self):
         if self.image_shape is not None:
@@ -75,7 +77,7 @@ class FlowPolicyConfig:
                 raise ValueError(f"FlowPolicyConfig.image_shape={self.image_shape}: give (H, W, C) with H*W*C <= "
                                  f"obs_dim={self.obs_dim}.")
         for name in ("obs_dim", "action_dim", "H", "hidden", "depth", "context_dim", "num_steps", "cnn_filters", "cnn_layers",
-                     "cnn_features"):
+                     "cnn_features", "cnn_strided"):
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"FlowPolicyConfig.{name}={v!r}: set it to a positive int.")
@@ -118,7 +120,7 @@ class FlowPolicy(nnx.Module):
         c, act = config, ACTIVATIONS[config.activation]
         self.config = c
         self.cnn = None if c.image_shape is None else ConvEncoder(
-            c.image_shape, c.cnn_features, rngs=rngs, filters=c.cnn_filters, layers=c.cnn_layers)
+            c.image_shape, c.cnn_features, rngs=rngs, filters=c.cnn_filters, layers=c.cnn_layers, strided=c.cnn_strided)
         in_dim = c.obs_dim if c.image_shape is None else c.cnn_features + c.obs_dim - int(np.prod(c.image_shape))
         self.backbone = MLP(in_dim, c.hidden, c.depth, c.context_dim, rngs=rngs, activation=act)
         self.expert = MLP(

@@ -37,12 +37,16 @@ class AlohaBCConfig:
     """Hidden layers of each MLP."""
     context_dim: int = 128
     """Backbone output the expert conditions on."""
-    cnn_filters: int = 32
-    """Channels of the CNN's 3x3 convolutions."""
+    cnn_filters: int = 16
+    """Channels of the CNN's 3x3 convolutions (16: 0.30 s per batch of 256 on one CPU core against
+    0.77 s with 32, at 3 strided layers; 1.80 s with 32 and the paper encoder's one)."""
     cnn_layers: int = 4
     """Convolutions of the CNN (stride 2, then 1)."""
     cnn_features: int = 64
     """The CNN's feature vector."""
+    cnn_strided: int = 3
+    """Leading convolutions with stride 2 (64x64 -> 31 -> 15 -> 7 -> 5): about a sixth of the
+    compute of one strided layer, which makes 30 epochs affordable on a CPU core."""
     batch_size: int = 256
     """BC minibatch."""
     lr: float = 3e-4
@@ -81,7 +85,7 @@ def train_base(demos: str | Path, config: AlohaBCConfig = AlohaBCConfig(), progr
     pc = flow.FlowPolicyConfig(
         obs_dim=data["obs"].shape[1], action_dim=data["actions"].shape[2], H=config.H, hidden=config.hidden,
         depth=config.depth, context_dim=config.context_dim, num_steps=config.num_steps, image_shape=(size, size, 3),
-        cnn_filters=config.cnn_filters, cnn_layers=config.cnn_layers, cnn_features=config.cnn_features,
+        cnn_filters=config.cnn_filters, cnn_layers=config.cnn_layers, cnn_features=config.cnn_features, cnn_strided=config.cnn_strided,
     )
     policy, losses = flow.train_bc(pc, data["obs"], data["actions"], mask=data["mask"], seed=config.seed,
                                    epochs=config.epochs, batch_size=config.batch_size, lr=config.lr, progress=progress)
@@ -104,7 +108,7 @@ def model_card(meta: dict, base: dict) -> str:
 - Demonstrations: {meta.get('demo_episodes')} scripted episodes (ACT's waypoint script as joint targets),
   {meta.get('demo_samples')} chunks of H = {bc.get('H')} joint targets, the positions past an episode's end masked.
 - Policy: image flow policy; `encode` = CNN ({bc.get('cnn_layers')} x {bc.get('cnn_filters')} filters, 64x64 `top` image)
-  with the joint state, {bc.get('depth')} x {bc.get('hidden')} MLP; `denoise` = flow expert, {bc.get('num_steps')} Euler steps.
+  ({bc.get('cnn_strided', 1)} leading stride-2 layers) with the joint state, {bc.get('depth')} x {bc.get('hidden')} MLP; `denoise` = flow expert, {bc.get('num_steps')} Euler steps.
 - BC: {bc.get('epochs')} epochs, batch {bc.get('batch_size')}, lr {bc.get('lr')}; final loss {float(np.round(meta.get('bc_loss', [np.nan])[-1], 4))}.
 - Success over {base.get('episodes')} episodes per cell under the conditions finetuning starts from
   (preset `{base.get('preset')}`, e = {base.get('e')}, H = {base.get('H')}, first chunk `{base.get('first_chunk')}`):

@@ -72,9 +72,10 @@ class HostPrograms:
             self._start(ts)
         rng, keys = self._keys(ts)
         keys = np.asarray(keys)
-        R, N = len(self.seeds), self.N
-        trans = jax.tree_util.tree_map(lambda x: np.zeros((R, N) + x.shape[2:], x.dtype), ts.buffer.data)  # shapes only
-        valid = np.zeros((R, N), bool)
+        R, N, P = len(self.seeds), self.N, self.spec.transitions_per_cycle
+        # environment i's transitions at [i * P, (i + 1) * P) (residual RL: one per step; shapes only)
+        trans = jax.tree_util.tree_map(lambda x: np.zeros((R, N * P) + x.shape[2:], x.dtype), ts.buffer.data)
+        valid = np.zeros((R, N * P), bool)
         stats = {"env_steps": np.zeros((R, N), np.int32), "episodes": np.zeros((R, N), bool),
                  "successes": np.zeros((R, N), bool)}
         for r in range(R):
@@ -83,9 +84,11 @@ class HostPrograms:
                 clock.engine.set_policy(agent, act_mode)
                 out = clock.cycle(jnp.asarray(keys[r, i]))
                 if out.transition is not None:
-                    for k, v in out.transition.items():
-                        trans[k][r, i] = v
-                    valid[r, i] = True
+                    steps = out.transition if isinstance(out.transition, list) else [out.transition]
+                    for k, tr in enumerate(steps):
+                        for name, v in tr.items():
+                            trans[name][r, i * P + k] = v
+                        valid[r, i * P + k] = True
                 stats["env_steps"][r, i] = len(out.executed)
                 stats["episodes"][r, i] = out.episode_over
                 stats["successes"][r, i] = out.success

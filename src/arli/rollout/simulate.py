@@ -213,6 +213,23 @@ def _play(env: Env, env_state, obs, alive, actions, keys, active=None):
     return env_state, obs, alive, out
 
 
+def residual_edit(agent, act_mode: ActMode, x: jax.Array, key: jax.Array, action_dim: int, b_w: float) -> jax.Array:
+    """Residual RL's a_res `[A]` on x = (s_t, a_t) for an act mode: pi_rl's sample or mean, the
+    warm-up's uniform edit inside [-b_w, b_w], or (the base policy alone) zero."""
+    if act_mode == "policy":
+        return sac.sample_actions(agent, x, key)
+    if act_mode == "mean":
+        return sac.sample_actions(agent, x, key, deterministic=True)
+    if act_mode == "warmup":
+        return jax.random.uniform(key, (action_dim,), minval=-b_w, maxval=b_w) * dsrl.SUPPORT_MARGIN
+    return jnp.zeros((action_dim,), jnp.float32)
+
+
+def residual_reward(spec: RolloutSpec, success, terminal):
+    """Residual RL's per-step reward: -1, 0 at success, -1/(1-gamma) at a failure terminal."""
+    return jnp.where(success, 0.0, jnp.where(terminal, -1.0 / (1.0 - spec.gamma), -1.0))
+
+
 def _play_residual(env, spec, agent, act_mode, env_state, obs, alive, base_actions, next_actions, active, key):
     """`_play` with residual RL: each step executes a_t + a_res, a_res = pi_rl(s_t, a_t).
 
@@ -230,20 +247,13 @@ def _play_residual(env, spec, agent, act_mode, env_state, obs, alive, base_actio
         alive = alive_in & act
         k_act, k_env = jax.random.split(k)
         x = jnp.concatenate([spec.rl_obs(o), a])
-        if act_mode == "policy":
-            a_res = sac.sample_actions(agent, x, k_act)
-        elif act_mode == "mean":
-            a_res = sac.sample_actions(agent, x, k_act, deterministic=True)
-        elif act_mode == "warmup":
-            a_res = jax.random.uniform(k_act, (A,), minval=-b_w, maxval=b_w) * dsrl.SUPPORT_MARGIN
-        else:
-            a_res = jnp.zeros((A,), jnp.float32)
+        a_res = residual_edit(agent, act_mode, x, k_act, A, b_w)
         s2, o2, r, done, info = env.step(s, a + a_res, k_env)
         s = jax.tree_util.tree_map(lambda new, old: jnp.where(alive, new, old), s2, s)
         o_next = jnp.where(alive, o2, o)
         success, truncated = alive & info["success"], alive & info["truncated"]
         terminal = alive & done & ~truncated
-        reward = jnp.where(success, 0.0, jnp.where(terminal, -1.0 / (1.0 - spec.gamma), -1.0))
+        reward = residual_reward(spec, success, terminal)
         trans = make_transition(
             obs=x, actions=a_res, rewards=jnp.float32(reward), masks=jnp.where(terminal, 0.0, 1.0),
             discounts=jnp.float32(spec.gamma), next_obs=jnp.concatenate([spec.rl_obs(o_next), a_next]),

@@ -60,11 +60,19 @@ class Played:
     late) or `hold` (late and nothing left to play)."""
 
 
-def make_pi_rl(spec: sim.RolloutSpec, act_mode: sim.ActMode, action_dim: int) -> Callable:
-    """Jitted `pi(agent, s_rl, key) -> w` for an act mode (the simulator's `choose_w`)."""
+def make_pi_rl(spec: sim.RolloutSpec, act_mode: sim.ActMode, action_dim: int) -> tuple[Callable, Callable | None]:
+    """Jitted `pi(agent, s_rl, key) -> w` for an act mode (the simulator's `choose_w`), and for
+    residual RL (whose chunks come from the base policy's own noise) the per-step
+    `edit(agent, x, key) -> a_res` on x = (s_t, a_t) (the simulator's `residual_edit`)."""
     if act_mode not in ("policy", "mean", "warmup", "base"):
         raise ConfigError(f"act_mode must be policy|mean|warmup|base, got {act_mode!r}")
-    return jax.jit(lambda agent, s_rl, key: sim.choose_w(spec, agent, act_mode, s_rl, action_dim, key))
+    if not spec.residual:
+        return jax.jit(lambda agent, s_rl, key: sim.choose_w(spec, agent, act_mode, s_rl, action_dim, key)), None
+    b_w = spec.b_w
+    decide = jax.jit(lambda agent, s_rl, key: sim.choose_w(spec, agent, "base", s_rl, action_dim, key))
+    edit = jax.jit(lambda agent, x, key: sim.residual_edit(agent, act_mode, x, key, action_dim,
+                                                           agent.config.b_w if agent is not None else b_w))
+    return decide, edit
 
 
 def cycle_keys(key: jax.Array, n_prologue: int, L: int) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
@@ -95,8 +103,6 @@ class Engine:
 
     def __init__(self, spec: sim.RolloutSpec, backend: BasePolicy, agent: sac.SACAgent | None = None,
                  act_mode: sim.ActMode = "base", rtc_scale: float = 1.0):
-        if spec.residual:
-            raise ConfigError("the host engine runs noise-space methods (DSRL/ARLI); residual RL runs in the simulator only")
         m = backend.metadata
         if m.H != spec.timing.H or m.noise_shape != (m.H, m.action_dim):
             raise ConfigError(
@@ -109,7 +115,7 @@ class Engine:
         self.A = m.action_dim
         self.act_mode = act_mode
         self._pis = {act_mode: make_pi_rl(spec, act_mode, self.A)}
-        self._pi = self._pis[act_mode]
+        self._pi, self._edit = self._pis[act_mode]
         self._rl_state = jax.jit(functools.partial(sim.rl_state, spec))
         T = self.timing
         self._prefix = None
@@ -129,7 +135,8 @@ class Engine:
             raise ConfigError(f"act_mode={act_mode!r} needs a trained agent; use 'base' or 'warmup' without one")
         if act_mode not in self._pis:
             self._pis[act_mode] = make_pi_rl(self.spec, act_mode, self.A)
-        self.agent, self.act_mode, self._pi = agent, act_mode, self._pis[act_mode]
+        self.agent, self.act_mode = agent, act_mode
+        self._pi, self._edit = self._pis[act_mode]
 
     # ---- episode state ---------------------------------------------------------------------
     def start_episode(self, hold: np.ndarray) -> None:
@@ -239,6 +246,14 @@ class Engine:
         """pi_rl's noise w `[w_dim]` (timed as `pi_rl`)."""
         return self._timed("pi_rl", self._pi, self.agent, s_rl, key)
 
+    def residual_input(self, obs: Any, base_action: np.ndarray) -> jax.Array:
+        """Residual RL's x = (s_t, a_t): pi_rl's part of the observation and the base action."""
+        return jnp.concatenate([self.spec.rl_obs(jnp.asarray(obs)), jnp.asarray(base_action, jnp.float32)])
+
+    def residual(self, x: jax.Array, key: jax.Array) -> np.ndarray:
+        """Residual RL's edit a_res `[A]` of one step (timed as `pi_rl`)."""
+        return np.asarray(self._timed("pi_rl", self._edit, self.agent, x, key), np.float32)
+
     def denoise(self, context: Any, w: jax.Array, guidance: rtc.Guidance | None) -> np.ndarray:
         """The chunk `[H, A]` from w (expanded to `[H, A]` noise), RTC-guided if given (timed as `denoise`)."""
         noise = np.asarray(dsrl.to_chunk_noise(jnp.asarray(w), self.spec.noise, self.timing.H, self.A), np.float32)
@@ -249,9 +264,9 @@ class Engine:
 class CycleOut:
     """What one step-clock cycle produced."""
 
-    transition: dict | None
+    transition: dict | list[dict] | None
     """The latent transition (s_rl, w, r, mask, discount, s_rl'), or None if the episode ended
-    before its decision."""
+    before its decision; residual RL: the list of its steps' transitions."""
     executed: list[Played]
     """Every tick of the cycle (the prologue's included)."""
     episode_over: bool
@@ -300,20 +315,40 @@ class StepClock:
             self.views[t] = self._view(self.obs[t])
         return self.views[t]
 
-    def _tick(self, key: jax.Array) -> tuple[Played, dict]:
-        """Encode if the schedule says the backbone starts now, then execute tick t."""
+    def _tick(self, key: jax.Array, residual: bool = False) -> tuple[Played, dict]:
+        """Encode if the schedule says the backbone starts now, then execute tick t; with `residual`
+        (residual RL's steps after a decision) pi_rl edits the base action a_t first, with the first
+        half of the step's key, and the env steps with the second (the simulator's protocol)."""
         T, t = self.T, self.t
         nxt = len(self.contexts)
         if schedule.backbone_obs_step(T, nxt) == t:
             self.contexts[nxt] = self.engine.encode(self.seen(t))
         played = self.engine.action(t, np.asarray(self._hold(self.state)))
         assert played.how == "committed", f"step clock: step {t} has nothing committed ({played.source})"
+        extra = {}
+        if residual:
+            k_act, key = jax.random.split(key)
+            x = self.engine.residual_input(self.seen(t), played.action)
+            a_res = self.engine.residual(x, k_act)
+            extra = dict(x=x, a_res=a_res)
+            played = dataclasses.replace(played, action=played.action + a_res)
         self.state, obs, r, done, info = self._step(self.state, jnp.asarray(played.action), key)
         self.t += 1
         self.obs[self.t] = obs
         if self.on_step is not None:
             self.on_step(self.state)
-        return played, dict(reward=r, done=bool(done), success=bool(info["success"]), truncated=bool(info["truncated"]))
+        return played, dict(reward=r, done=bool(done), success=bool(info["success"]), truncated=bool(info["truncated"]), **extra)
+
+    def _residual_transition(self, out: dict) -> dict:
+        """Residual RL's transition of the step just played: ((s_t, a_t), a_res, r, mask, gamma,
+        (s_{t+1}, a_{t+1})), a_{t+1} the base action committed for the next step."""
+        eng = self.engine
+        terminal = out["done"] and not out["truncated"]
+        a_next = eng.committed.get(self.t, np.zeros(eng.A, np.float32))
+        reward = sim.residual_reward(eng.spec, out["success"], terminal)
+        return sim.make_transition(obs=np.asarray(out["x"]), actions=out["a_res"], rewards=np.float32(reward),
+                                   masks=np.float32(0.0 if terminal else 1.0), discounts=np.float32(self.spec_gamma),
+                                   next_obs=np.asarray(eng.residual_input(self.seen(self.t), a_next)))
 
     def _s_rl(self, j: int, hold: np.ndarray) -> jax.Array:
         """Chunk j's RL state at the episode's current step (s_{t-d} is the last one seen if the
@@ -348,9 +383,11 @@ class StepClock:
         self.j += 1
         stop = schedule.decision_step(T, j + 1)
         steps = stop - self.t
-        rewards, success, truncated = [], False, False
+        rewards, success, truncated, per_step = [], False, False, []
         for k in range(steps):
-            played, out = self._tick(step_keys[k])
+            played, out = self._tick(step_keys[k], residual=eng.spec.residual)
+            if eng.spec.residual:
+                per_step.append(self._residual_transition(out))
             executed.append(played)
             rewards.append(out["reward"])
             success |= out["success"]
@@ -364,6 +401,8 @@ class StepClock:
                                      np.sum(np.asarray(rewards, np.float32), dtype=np.float32))
         trans = sim.make_transition(obs=np.asarray(s_rl), actions=np.asarray(w), rewards=reward, masks=mask,
                                     discounts=discount, next_obs=np.asarray(s_rl_next))
+        if eng.spec.residual:
+            trans = per_step
         if ended:
             self._new_episode(k_reset)
         return CycleOut(trans, executed, ended, success)

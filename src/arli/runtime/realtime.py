@@ -418,6 +418,9 @@ def run(robot: Robot, backend: BasePolicy, spec: sim.RolloutSpec, config: Realti
     "calibration") and the runtime (played ticks, decisions, episodes with their transitions).
     `make_runtime` builds the runtime once the engine (with the delays used) exists, before the
     first episode starts (an online actor subclasses `Runtime` and starts its learner there)."""
+    if spec.residual:
+        raise ConfigError("the wall-clock runtime runs noise-space methods (DSRL/ARLI): residual RL edits every "
+                          "tick, which its control loop does not call pi_rl for; run residual RL on a step clock")
     backend.warmup(spec.rtc.beta if spec.rtc is not None else None)
     obs0 = robot.observe().obs
     switch, threshold = sys.getswitchinterval(), gc.get_threshold()
