@@ -462,13 +462,20 @@ def update(agent: SACAgent, batch: Batch, key: jax.Array) -> tuple[SACAgent, dic
     return new_agent, metrics
 
 
+PIXEL_UNROLL = 64
+"""The most updates of a pixel agent `update_from_buffer` unrolls (UTD 25 of the paper's Aloha preset fits)."""
+
+
 @functools.partial(jax.jit, static_argnames="num_steps")
 def update_from_buffer(
     agent: SACAgent, buffer: replay.ReplayBuffer, key: jax.Array, num_steps: int
 ) -> tuple[SACAgent, dict[str, jax.Array]]:
     """`num_steps` updates in one scan, each on a fresh `config.batch_size` sample; mean metrics.
 
-    Step `i` uses `sample_key, update_key = split(split(key, num_steps)[i])`.
+    Step `i` uses `sample_key, update_key = split(split(key, num_steps)[i])`. A pixel agent's scan
+    of at most `PIXEL_UNROLL` steps is unrolled: XLA on CPU runs convolutions inside a loop about
+    9x slower than unrolled (a longer scan stays a loop: its unrolled program would be too large
+    to compile).
     """
 
     def body(agent: SACAgent, step_key: jax.Array) -> tuple[SACAgent, dict[str, jax.Array]]:
@@ -476,5 +483,6 @@ def update_from_buffer(
         batch = replay.sample(buffer, sample_key, agent.config.batch_size)
         return update(agent, batch, update_key)
 
-    agent, metrics = jax.lax.scan(body, agent, jax.random.split(key, num_steps))
+    unroll = num_steps if agent.config.image_shape is not None and num_steps <= PIXEL_UNROLL else 1
+    agent, metrics = jax.lax.scan(body, agent, jax.random.split(key, num_steps), unroll=unroll)
     return agent, jax.tree_util.tree_map(lambda m: m.mean(axis=0), metrics)

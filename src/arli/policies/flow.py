@@ -213,27 +213,51 @@ def _check_data(config: FlowPolicyConfig, obs: np.ndarray, chunks: np.ndarray, m
         raise ValueError(f"mask has shape {mask.shape}; pass it as [N, H] = {chunks.shape[:2]} like the chunks.")
 
 
+def _bc_batches(n: int, bs: int, shuffle_rng, epoch) -> jax.Array:
+    """An epoch's minibatch rows `[n // bs, bs]` (the remainder is dropped per epoch; reshuffling
+    covers it across epochs)."""
+    nb = n // bs
+    return jax.random.permutation(jax.random.fold_in(shuffle_rng, epoch), n)[: nb * bs].reshape(nb, bs)
+
+
+def _bc_update(graphdef, lr, obs, chunks, mask, loss_rng, epoch, nb, carry, inp):
+    """One Adam step of BC on the rows `idx`; step `step` of the epoch draws its flow noise and
+    times from `fold_in(loss_rng, epoch * nb + step)`."""
+    params, opt_state = carry
+    idx, step = inp  # [bs], []
+    key = jax.random.fold_in(loss_rng, epoch * nb + step)
+    loss_fn = lambda p: bc_loss(nnx.merge(graphdef, p), obs[idx], chunks[idx], key, mask[idx])
+    loss, grads = jax.value_and_grad(loss_fn)(params)
+    updates, opt_state = optax.adam(lr).update(grads, opt_state, params)
+    return (optax.apply_updates(params, updates), opt_state), loss
+
+
 @functools.partial(jax.jit, static_argnames=("graphdef", "lr", "bs"))
 def _bc_epoch(graphdef, params, opt_state, obs, chunks, mask, shuffle_rng, loss_rng, epoch, *, lr, bs):
     """One shuffled epoch of Adam steps in a scan; module-level so equal setups share a compile."""
-    tx = optax.adam(lr)
-    n = obs.shape[0]
-    nb = n // bs  # the remainder is dropped per epoch; reshuffling covers it across epochs
-    perm = jax.random.permutation(jax.random.fold_in(shuffle_rng, epoch), n)[: nb * bs]
-
-    def update(carry, inp):
-        params, opt_state = carry
-        idx, step = inp  # [bs], []
-        key = jax.random.fold_in(loss_rng, epoch * nb + step)
-        loss_fn = lambda p: bc_loss(nnx.merge(graphdef, p), obs[idx], chunks[idx], key, mask[idx])
-        loss, grads = jax.value_and_grad(loss_fn)(params)
-        updates, opt_state = tx.update(grads, opt_state, params)
-        return (optax.apply_updates(params, updates), opt_state), loss
-
-    (params, opt_state), losses = jax.lax.scan(
-        update, (params, opt_state), (perm.reshape(nb, bs), jnp.arange(nb))
-    )
+    batches = _bc_batches(obs.shape[0], bs, shuffle_rng, epoch)
+    nb = batches.shape[0]
+    update = functools.partial(_bc_update, graphdef, lr, obs, chunks, mask, loss_rng, epoch, nb)
+    (params, opt_state), losses = jax.lax.scan(update, (params, opt_state), (batches, jnp.arange(nb)))
     return params, opt_state, losses.mean()
+
+
+@functools.partial(jax.jit, static_argnames=("graphdef", "lr", "nb"), donate_argnums=1)
+def _bc_step(graphdef, carry, obs, chunks, mask, loss_rng, epoch, idx, step, *, lr, nb):
+    """`_bc_epoch`'s step `step` as its own program (image policies; see `train_bc`)."""
+    return _bc_update(graphdef, lr, obs, chunks, mask, loss_rng, epoch, nb, carry, (idx, step))
+
+
+def _bc_epoch_stepwise(graphdef, params, opt_state, obs, chunks, mask, shuffle_rng, loss_rng, epoch, *, lr, bs):
+    """`_bc_epoch` with one program call per step: XLA on CPU runs convolutions inside a loop about
+    9x slower than at a program's top level, so an image backbone trains step by step."""
+    batches = _bc_batches(obs.shape[0], bs, shuffle_rng, epoch)
+    nb = batches.shape[0]
+    carry, losses = (params, opt_state), []
+    for step in range(nb):
+        carry, loss = _bc_step(graphdef, carry, obs, chunks, mask, loss_rng, epoch, batches[step], step, lr=lr, nb=nb)
+        losses.append(loss)
+    return carry[0], carry[1], jnp.mean(jnp.stack(losses))
 
 
 def train_bc(
@@ -276,7 +300,7 @@ def train_bc(
 
     with track("train/bc", epochs, enabled=progress) as bar:
         for epoch in range(epochs):
-            params, opt_state, loss = _bc_epoch(
+            params, opt_state, loss = (_bc_epoch if config.image_shape is None else _bc_epoch_stepwise)(
                 graphdef, params, opt_state, obs_d, chunks_d, mask_d, shuffle_rng, loss_rng, epoch,
                 lr=lr, bs=bs,
             )
