@@ -177,7 +177,8 @@ def main() -> None:
                                                "final_success_per_seed", "train_success_per_seed", "curve", "train_curve",
                                                "final_success_sampled_mean", "final_success_sampled_stderr",
                                                "final_success_sampled_per_seed", "curve_sampled", "successes_per_hour_mean",
-                                               "successes_per_hour_per_seed") if k in r}
+                                               "successes_per_hour_per_seed", "wall_s", "env_steps_per_s",
+                                               "updates_per_s") if k in r}
                            for m, r in s["methods"].items()}},
         }
         if kept:

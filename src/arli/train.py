@@ -385,6 +385,7 @@ def finetune_batch(cfgs, run_dirs, resume: bool = False, progress: bool = True) 
             r.save(ts, it, digest)
 
     ts, done_iters = _open_runs(runs, template, resume, digest)
+    t_mark = time.time()
     if done_iters is None:
         done_iters = 0
         warm_cycles = math.ceil(cfg.warmup_transitions / (cfg.num_envs * spec.transitions_per_cycle))
@@ -393,7 +394,8 @@ def finetune_batch(cfgs, run_dirs, resume: bool = False, progress: bool = True) 
         normal = np.asarray(eval_j(policy, ts.agent, eval_key(0), rtc_scale, "base"))
         for r in runs:
             b = base[r.rows].tolist()
-            first = {"eval/success": b, "eval/base_success": b, "eval/base_success_normal": normal[r.rows].tolist()}
+            first = {"eval/success": b, "eval/base_success": b, "eval/base_success_normal": normal[r.rows].tolist(),
+                     "time/wall_s": time.time() - t_mark}
             r.history = [_record(0, r.take(ts), first | ({"eval/success_sampled": b} if cfg.eval_sampled else {}),
                                  control_hz=cfg.control_hz)]
     for r in runs:
@@ -416,15 +418,19 @@ def finetune_batch(cfgs, run_dirs, resume: bool = False, progress: bool = True) 
                 succ = np.asarray(eval_j(policy, ts.agent, eval_key(done_iters), rtc_scale, "mean"))
                 if cfg.eval_sampled:
                     sampled = np.asarray(eval_j(policy, ts.agent, eval_key(done_iters), rtc_scale, "policy"))
+                now = time.time()
                 for r in runs:
                     m = {k: np.asarray(v)[r.rows, -1].tolist() for k, v in metrics.items()}
                     m["eval/success"] = succ[r.rows].tolist()
+                    # wall time of the run so far, summed over the sessions that resumed it
+                    m["time/wall_s"] = (r.history[-1].get("time/wall_s", 0.0) if r.history else 0.0) + now - t_mark
                     if cfg.eval_sampled:
                         m["eval/success_sampled"] = sampled[r.rows].tolist()
                     rec = _record(done_iters, r.take(ts), m, r.history[-1] if r.history else None, cfg.control_hz)
                     r.history.append(rec)
                     checkpoint.append_jsonl(r.metrics, rec)
                 save(ts, done_iters)
+                t_mark = time.time()
                 bar.update(completed=done_iters, info=f"env steps {float(np.asarray(ts.env_steps).mean()):.0f}, eval/success={succ.mean():.2f}")
         except KeyboardInterrupt:
             save(ts, done_iters)
@@ -433,14 +439,15 @@ def finetune_batch(cfgs, run_dirs, resume: bool = False, progress: bool = True) 
     if done_iters == 0 or not all(r.ckpt.exists() for r in runs):
         save(ts, done_iters)
     wall = time.time() - t0
-    summaries = [_summary(r, [c.method for c in cfgs], digest, wall) for r in runs]
+    summaries = [_summary(r, [c.method for c in cfgs], digest, wall, num_updates) for r in runs]
     for r, summary in zip(runs, summaries):
         checkpoint.write_json(r.dir / "summary.json", summary)
     return summaries
 
 
-def _summary(run: _Run, batch: list[str], digest: str, wall_s: float) -> dict:
-    """A run's final summary: last evaluation, base success, curves (summary.json)."""
+def _summary(run: _Run, batch: list[str], digest: str, wall_s: float, num_updates: int) -> dict:
+    """A run's final summary: last evaluation, base success, curves (summary.json); `wall_s` is the
+    run's time over all the sessions that resumed it (`time/wall_s`), `session_wall_s` this session's."""
     h = run.history
     return {
         "method": run.cfg.method,
@@ -458,7 +465,9 @@ def _summary(run: _Run, batch: list[str], digest: str, wall_s: float) -> dict:
         **({"final_success_sampled": h[-1]["eval/success_sampled"], "curve_sampled": _curve(h, "eval/success_sampled")}
            if "eval/success_sampled" in h[-1] else {}),
         "batched_with": [m for m in batch if m != run.cfg.method],
-        "wall_s": wall_s,
+        "wall_s": h[-1].get("time/wall_s"),  # None for a run whose metrics predate `time/wall_s`
+        "session_wall_s": wall_s,
+        "updates": int(h[-1]["iteration"]) * num_updates,  # SAC gradient steps per seed
     }
 
 

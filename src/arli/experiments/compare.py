@@ -158,6 +158,11 @@ def summarise(benchmark: str, cfg: presets.FinetuneConfig, results: dict, base_b
         if r.get("successes_per_hour") is not None:
             methods[m] |= {"successes_per_hour_mean": float(np.mean(r["successes_per_hour"])),
                            "successes_per_hour_per_seed": [float(x) for x in r["successes_per_hour"]]}
+        if r.get("wall_s") and r.get("updates") is not None:
+            # the loop's rate over all the batch's seeds (and methods batched with it), evaluations included
+            methods[m] |= {"wall_s": float(r["wall_s"]),
+                           "env_steps_per_s": float(r["env_steps"] * len(r["seeds"]) / r["wall_s"]),
+                           "updates_per_s": float(r["updates"] * len(r["seeds"]) / r["wall_s"])}
         if "final_success_sampled" in r:
             methods[m] |= {"final_success_sampled_mean": float(np.mean(r["final_success_sampled"])),
                            "final_success_sampled_stderr": stderr(r["final_success_sampled"]),
