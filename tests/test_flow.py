@@ -291,3 +291,32 @@ def test_image_backbone_reads_pixels_learns_and_round_trips(tmp_path):
     np.testing.assert_array_equal(f(loaded, ot, ws), f(pol, ot, ws))
     with pytest.raises(ValueError, match="image_shape"):
         flow.FlowPolicyConfig(obs_dim=10, action_dim=2, image_shape=(4, 4, 1))
+
+
+def test_action_affine_runs_the_flow_in_standardised_units():
+    """With action_loc/action_scale the sampler returns loc + scale * (the identity flow's output),
+    RTC's target is standardised the same way, and the BC loss sees (A - loc) / scale."""
+    import dataclasses
+
+    from flax import nnx
+
+    from arli.policies import rtc
+
+    base = flow.FlowPolicyConfig(obs_dim=3, action_dim=2, H=4, hidden=16, depth=1, context_dim=4)
+    affine = dataclasses.replace(base, action_loc=(1.0, -2.0), action_scale=(0.5, 3.0))
+    p0, p1 = flow.FlowPolicy(base, rngs=nnx.Rngs(0)), flow.FlowPolicy(affine, rngs=nnx.Rngs(0))
+    obs, w = jnp.ones((3,)), jax.random.normal(jax.random.key(1), (4, 2))
+    loc, scale = jnp.array([1.0, -2.0]), jnp.array([0.5, 3.0])
+    np.testing.assert_allclose(flow.sample(p1, obs, w), loc + scale * flow.sample(p0, obs, w), rtol=1e-5, atol=1e-5)
+    target = jax.random.normal(jax.random.key(2), (4, 2))
+    g = lambda t: rtc.Guidance(target=t, weights=jnp.array([1.0, 1.0, 0.0, 0.0]), beta=5.0)  # noqa: E731
+    np.testing.assert_allclose(flow.sample(p1, obs, w, g(loc + scale * target)),
+                               loc + scale * flow.sample(p0, obs, w, g(target)), rtol=1e-4, atol=1e-4)
+    chunk = jax.random.normal(jax.random.key(3), (5, 4, 2))
+    k = jax.random.key(4)
+    np.testing.assert_allclose(flow.bc_loss(p1, jnp.ones((5, 3)), loc + scale * chunk, k),
+                               flow.bc_loss(p0, jnp.ones((5, 3)), chunk, k), rtol=1e-5)
+    again = flow.FlowPolicyConfig.from_dict(affine.to_dict())
+    assert again == affine
+    with pytest.raises(ValueError, match="together"):
+        dataclasses.replace(base, action_loc=(0.0, 0.0))

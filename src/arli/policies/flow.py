@@ -69,6 +69,12 @@ class FlowPolicyConfig:
     """Size of the image backbone's feature vector."""
     cnn_strided: int = 1
     """Leading convolutions of the image backbone with stride 2 (the rest stride 1)."""
+    action_loc: tuple[float, ...] | None = None
+    """Per-dimension action offset: the flow runs on `(a - action_loc) / action_scale` (e.g. the
+    demonstrations' mean and std, for joint targets of very different ranges); None: identity.
+    Chunks, BC targets and RTC's committed actions are in the env's units outside the flow."""
+    action_scale: tuple[float, ...] | None = None
+    """Per-dimension action scale (> 0), with `action_loc`."""
 
     def __post_init__(self):
         if self.image_shape is not None:
@@ -81,6 +87,15 @@ class FlowPolicyConfig:
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"FlowPolicyConfig.{name}={v!r}: set it to a positive int.")
+        if (self.action_loc is None) != (self.action_scale is None):
+            raise ValueError("FlowPolicyConfig: give action_loc and action_scale together (or neither).")
+        if self.action_loc is not None:
+            object.__setattr__(self, "action_loc", tuple(float(x) for x in self.action_loc))
+            object.__setattr__(self, "action_scale", tuple(float(x) for x in self.action_scale))
+            if len(self.action_loc) != self.action_dim or len(self.action_scale) != self.action_dim \
+                    or min(self.action_scale) <= 0:
+                raise ValueError(f"FlowPolicyConfig: action_loc and action_scale need {self.action_dim} values, "
+                                 "the scales > 0.")
         if self.activation not in ACTIVATIONS:
             raise ValueError(
                 f"FlowPolicyConfig.activation={self.activation!r}: choose one of "
@@ -90,8 +105,9 @@ class FlowPolicyConfig:
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict of all fields (msgpack-ready too: the image shape as a list)."""
         d = dataclasses.asdict(self)
-        if d["image_shape"] is not None:
-            d["image_shape"] = list(d["image_shape"])
+        for k in ("image_shape", "action_loc", "action_scale"):
+            if d[k] is not None:
+                d[k] = list(d[k])
         return d
 
     @classmethod
@@ -149,9 +165,14 @@ class FlowPolicy(nnx.Module):
 def denoise(
     policy: FlowPolicy, context: jax.Array, w: jax.Array, guidance: rtc.Guidance | None = None
 ) -> jax.Array:
-    """K Euler steps from `x_0 = w` (DESIGN.md §3), RTC-guided if `guidance` (§4) -> `[H, A]`."""
+    """K Euler steps from `x_0 = w` (DESIGN.md §3), RTC-guided if `guidance` (§4) -> `[H, A]`
+    (in the env's units: the flow's `action_loc` / `action_scale` are undone at the end, and RTC's
+    target is brought into the flow's units first)."""
     K = policy.config.num_steps
     dt = 1.0 / K
+    loc, scale = action_affine(policy.config)
+    if guidance is not None and loc is not None:
+        guidance = guidance.replace(target=(guidance.target - loc) / scale)
 
     def step(k, x):  # x [..., H, A]
         tau = k * dt
@@ -161,7 +182,15 @@ def denoise(
             v = rtc.guided_velocity(lambda x_: policy.velocity(context, x_, tau), x, tau, guidance)
         return x + dt * v
 
-    return jax.lax.fori_loop(0, K, step, jnp.asarray(w, jnp.float32))
+    x = jax.lax.fori_loop(0, K, step, jnp.asarray(w, jnp.float32))
+    return x if loc is None else loc + scale * x
+
+
+def action_affine(config: FlowPolicyConfig) -> tuple[jax.Array | None, jax.Array | None]:
+    """(action_loc, action_scale) as arrays `[A]`, or (None, None) for the identity."""
+    if config.action_loc is None:
+        return None, None
+    return jnp.asarray(config.action_loc, jnp.float32), jnp.asarray(config.action_scale, jnp.float32)
 
 
 def sample(
@@ -180,6 +209,9 @@ def bc_loss(
     those positions from the loss: the mean runs over the valid positions only, so padding never
     becomes a regression target.
     """
+    loc, scale = action_affine(policy.config)
+    if loc is not None:
+        chunk = (chunk - loc) / scale
     key_w, key_tau = jax.random.split(key)
     w = jax.random.normal(key_w, chunk.shape, chunk.dtype)  # [B, H, A]
     tau = jax.random.uniform(key_tau, chunk.shape[:1], chunk.dtype)  # [B]

@@ -51,6 +51,9 @@ class AlohaBCConfig:
     """BC minibatch."""
     lr: float = 3e-4
     """Adam learning rate."""
+    normalize: bool = True
+    """Run the flow on the joint targets standardised per dimension (the demonstrations' mean and
+    std, `FlowPolicyConfig.action_loc/action_scale`): their stds span 0.01 to 2.5 rad."""
     seed: int = 0
     """Initialisation and shuffling."""
 
@@ -82,10 +85,14 @@ def train_base(demos: str | Path, config: AlohaBCConfig = AlohaBCConfig(), progr
     frames = aloha_dataset.load_dataset(demos)
     data = chunk_dataset(frames, config.H)
     size = frames["image"].shape[1]
+    affine = {}
+    if config.normalize:
+        valid = data["actions"][data["mask"]]  # [n, A]: the real targets, not the padding
+        affine = dict(action_loc=tuple(valid.mean(0).tolist()), action_scale=tuple(np.maximum(valid.std(0), 1e-3).tolist()))
     pc = flow.FlowPolicyConfig(
         obs_dim=data["obs"].shape[1], action_dim=data["actions"].shape[2], H=config.H, hidden=config.hidden,
         depth=config.depth, context_dim=config.context_dim, num_steps=config.num_steps, image_shape=(size, size, 3),
-        cnn_filters=config.cnn_filters, cnn_layers=config.cnn_layers, cnn_features=config.cnn_features, cnn_strided=config.cnn_strided,
+        cnn_filters=config.cnn_filters, cnn_layers=config.cnn_layers, cnn_features=config.cnn_features, cnn_strided=config.cnn_strided, **affine,
     )
     policy, losses = flow.train_bc(pc, data["obs"], data["actions"], mask=data["mask"], seed=config.seed,
                                    epochs=config.epochs, batch_size=config.batch_size, lr=config.lr, progress=progress)
