@@ -297,7 +297,7 @@ def test_bc_chunks_and_image_base_policy_from_demonstrations(env, plan, tmp_path
     np.testing.assert_array_equal(data["mask"][9], [True, True, True] + [False] * 5)  # frames 9, 10, 11 remain
     np.testing.assert_array_equal(data["actions"][9, 3:], np.repeat(first.action[-1:], 5, axis=0))
     np.testing.assert_array_equal(data["episode"], [0] * 12 + [1] * 7)
-    cfg = A.AlohaBCConfig(H=8, epochs=2, hidden=16, depth=1, context_dim=8, cnn_filters=4, cnn_layers=2, cnn_features=8,
+    cfg = A.AlohaBCConfig(H=8, epochs=2, hidden=16, depth=1, context_dim=8, cnn_filters=4, cnn_layers=2, cnn_strided=1, cnn_features=8,
                           batch_size=8)
     policy, meta = A.train_base(tmp_path / "demos", cfg, progress=False)
     assert policy.config.obs_dim == env.view_dim and policy.config.image_shape == env.image_shape
@@ -315,7 +315,7 @@ def test_pixel_finetune_smoke_on_aloha(env, plan, tmp_path):
     from arli.pretrain import aloha as A
 
     write_tiny_demos(env, plan, tmp_path / "demos")
-    cfg = A.AlohaBCConfig(H=8, epochs=1, hidden=16, depth=1, context_dim=8, cnn_filters=4, cnn_layers=2, cnn_features=8,
+    cfg = A.AlohaBCConfig(H=8, epochs=1, hidden=16, depth=1, context_dim=8, cnn_filters=4, cnn_layers=2, cnn_strided=1, cnn_features=8,
                           batch_size=8)
     policy, meta = A.train_base(tmp_path / "demos", cfg, progress=False)
     flow.save_policy(tmp_path / "base.msgpack", policy, meta)

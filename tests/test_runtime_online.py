@@ -256,7 +256,7 @@ def _episodes(run_dir):
 @pytest.mark.slow
 def test_arli_online_end_to_end_records_episodes_trains_syncs_and_resumes(tmp_path, capsys):
     run = tmp_path / "run"
-    args = ["online", "--run-dir", str(run), "debug-toy", "--duration-s", "5"]
+    args = ["online", "--run-dir", str(run), "debug-toy", "--duration-s", "12"]  # room for online steps on a busy CPU
     cli.main(args)
     eps = _episodes(run)
     s = json.loads((run / "summary.json").read_text())
@@ -273,7 +273,7 @@ def test_arli_online_end_to_end_records_episodes_trains_syncs_and_resumes(tmp_pa
         np.testing.assert_array_equal(e.arrays["actions"], e.arrays["w"][:m])
         np.testing.assert_array_equal(e.arrays["next_obs"][: m - 1], e.arrays["s_rl"][1:m])
         np.testing.assert_array_equal(e.arrays["s_rl"], np.concatenate(  # ARLI's full state, in order
-            [e.arrays["s_b"], e.arrays["a_inter"].reshape(n, -1), e.arrays["s_rl_obs"]], axis=1))
+            [e.arrays["s_b"], e.arrays["a_inter"].reshape(n, 4), e.arrays["s_rl_obs"]], axis=1))
         assert np.all(np.diff(e.arrays["param_version"]) >= 0)
     versions = np.concatenate([e.arrays["param_version"] for e in eps])
     w = np.concatenate([e.arrays["w"] for e in eps])

@@ -147,6 +147,10 @@ def test_interrupt_then_resume_loses_nothing(tmp_path, monkeypatch):
     assert resumed["final_success"] == ref["final_success"]
     recs = checkpoint.read_jsonl(tmp_path / "run" / "metrics.jsonl")
     assert [r["iteration"] for r in recs] == [r["iteration"] for r in checkpoint.read_jsonl(tmp_path / "ref" / "metrics.jsonl")]
+    # the run's wall time adds up over both sessions, row by row, and reaches the summary
+    walls = [r["time/wall_s"] for r in recs]
+    assert walls == sorted(walls) and resumed["wall_s"] == walls[-1] > resumed["session_wall_s"]
+    assert resumed["updates"] == ref["updates"] == recs[-1]["iteration"] * cfg.sac.utd * cfg.num_envs
 
 
 def test_existing_run_dir_needs_resume(tmp_path):
