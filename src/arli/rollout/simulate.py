@@ -33,7 +33,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from arli import schedule
-from arli.agents import dsrl, sac
+from arli.agents import dsrl, residual, sac
 from arli.config import ConfigError, Timing
 from arli.envs.base import Env, EnvState
 from arli.policies import flow, rtc
@@ -213,6 +213,11 @@ def _play(env: Env, env_state, obs, alive, actions, keys, active=None):
     return env_state, obs, alive, out
 
 
+def residual_state(spec: RolloutSpec, obs: jax.Array, base_action: jax.Array) -> jax.Array:
+    """Residual RL's x = (s_t, a_t): pi_rl's features of the observation and the base action."""
+    return residual.residual_obs(spec.rl_obs(obs), base_action)
+
+
 def residual_edit(agent, act_mode: ActMode, x: jax.Array, key: jax.Array, action_dim: int, b_w: float) -> jax.Array:
     """Residual RL's a_res `[A]` on x = (s_t, a_t) for an act mode: pi_rl's sample or mean, the
     warm-up's uniform edit inside [-b_w, b_w], or (the base policy alone) zero."""
@@ -246,7 +251,7 @@ def _play_residual(env, spec, agent, act_mode, env_state, obs, alive, base_actio
         a, a_next, k, act = xs
         alive = alive_in & act
         k_act, k_env = jax.random.split(k)
-        x = jnp.concatenate([spec.rl_obs(o), a])
+        x = residual_state(spec, o, a)
         a_res = residual_edit(agent, act_mode, x, k_act, A, b_w)
         s2, o2, r, done, info = env.step(s, a + a_res, k_env)
         s = jax.tree_util.tree_map(lambda new, old: jnp.where(alive, new, old), s2, s)
@@ -256,7 +261,7 @@ def _play_residual(env, spec, agent, act_mode, env_state, obs, alive, base_actio
         reward = residual_reward(spec, success, terminal)
         trans = make_transition(
             obs=x, actions=a_res, rewards=jnp.float32(reward), masks=jnp.where(terminal, 0.0, 1.0),
-            discounts=jnp.float32(spec.gamma), next_obs=jnp.concatenate([spec.rl_obs(o_next), a_next]),
+            discounts=jnp.float32(spec.gamma), next_obs=residual_state(spec, o_next, a_next),
         )
         out = dict(reward=jnp.where(alive, r, 0.0), success=success, truncated=truncated,
                    done=alive & done, stepped=alive, obs=o_next)

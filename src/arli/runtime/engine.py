@@ -117,6 +117,7 @@ class Engine:
         self._pis = {act_mode: make_pi_rl(spec, act_mode, self.A)}
         self._pi, self._edit = self._pis[act_mode]
         self._rl_state = jax.jit(functools.partial(sim.rl_state, spec))
+        self._residual_state = jax.jit(functools.partial(sim.residual_state, spec))
         T = self.timing
         self._prefix = None
         if spec.rtc is not None:
@@ -247,8 +248,8 @@ class Engine:
         return self._timed("pi_rl", self._pi, self.agent, s_rl, key)
 
     def residual_input(self, obs: Any, base_action: np.ndarray) -> jax.Array:
-        """Residual RL's x = (s_t, a_t): pi_rl's part of the observation and the base action."""
-        return jnp.concatenate([self.spec.rl_obs(jnp.asarray(obs)), jnp.asarray(base_action, jnp.float32)])
+        """Residual RL's x = (s_t, a_t) (the simulator's `residual_state`)."""
+        return self._residual_state(jnp.asarray(obs), jnp.asarray(base_action, jnp.float32))
 
     def residual(self, x: jax.Array, key: jax.Array) -> np.ndarray:
         """Residual RL's edit a_res `[A]` of one step (timed as `pi_rl`)."""
@@ -395,14 +396,15 @@ class StepClock:
             if out["done"]:
                 ended = True
                 break
-        s_rl_next = self._s_rl(j + 1, hold)  # frozen final observation where the episode ended
-        discount = np.float32(self.spec_gamma ** steps)
-        reward, mask = latent_reward(eng.spec, discount, success, ended, truncated,
-                                     np.sum(np.asarray(rewards, np.float32), dtype=np.float32))
-        trans = sim.make_transition(obs=np.asarray(s_rl), actions=np.asarray(w), rewards=reward, masks=mask,
-                                    discounts=discount, next_obs=np.asarray(s_rl_next))
         if eng.spec.residual:
             trans = per_step
+        else:
+            s_rl_next = self._s_rl(j + 1, hold)  # frozen final observation where the episode ended
+            discount = np.float32(self.spec_gamma ** steps)
+            reward, mask = latent_reward(eng.spec, discount, success, ended, truncated,
+                                         np.sum(np.asarray(rewards, np.float32), dtype=np.float32))
+            trans = sim.make_transition(obs=np.asarray(s_rl), actions=np.asarray(w), rewards=reward, masks=mask,
+                                        discounts=discount, next_obs=np.asarray(s_rl_next))
         if ended:
             self._new_episode(k_reset)
         return CycleOut(trans, executed, ended, success)
