@@ -320,3 +320,5 @@ def test_action_affine_runs_the_flow_in_standardised_units():
     assert again == affine
     with pytest.raises(ValueError, match="together"):
         dataclasses.replace(base, action_loc=(0.0, 0.0))
+    with pytest.raises(ValueError, match="cnn_strided=5 exceeds cnn_layers=4"):
+        dataclasses.replace(base, cnn_strided=5)

@@ -66,10 +66,10 @@ class ConvEncoder(nnx.Module):
         if not 0 <= strided <= layers:
             raise ValueError(f"strided={strided}: give 0..{layers} (the leading convolutions with stride 2)")
         self.image_shape = tuple(image_shape)
-        self.convs = nnx.List([nnx.Conv(c if i == 0 else filters, filters, (3, 3), strides=2 if i < strided else 1,
-                                        padding="VALID", rngs=rngs) for i in range(layers)])
-        for i in range(layers):
-            s = 2 if i < strided else 1
+        strides = [2 if i < strided else 1 for i in range(layers)]
+        self.convs = nnx.List([nnx.Conv(c if i == 0 else filters, filters, (3, 3), strides=s, padding="VALID", rngs=rngs)
+                               for i, s in enumerate(strides)])
+        for s in strides:
             h, w = (h - 3) // s + 1, (w - 3) // s + 1
         if min(h, w) < 1:
             raise ValueError(f"images of shape {image_shape} are too small for {layers} 3x3 convolutions")

@@ -422,15 +422,17 @@ def finetune_batch(cfgs, run_dirs, resume: bool = False, progress: bool = True) 
                 for r in runs:
                     m = {k: np.asarray(v)[r.rows, -1].tolist() for k, v in metrics.items()}
                     m["eval/success"] = succ[r.rows].tolist()
-                    # wall time of the run so far, summed over the sessions that resumed it
-                    m["time/wall_s"] = (r.history[-1].get("time/wall_s", 0.0) if r.history else 0.0) + now - t_mark
+                    # wall time of the run so far, summed over the sessions that resumed it (unknown,
+                    # and left out, for a run whose earlier rows predate it)
+                    if "time/wall_s" in r.history[-1]:
+                        m["time/wall_s"] = r.history[-1]["time/wall_s"] + now - t_mark
                     if cfg.eval_sampled:
                         m["eval/success_sampled"] = sampled[r.rows].tolist()
                     rec = _record(done_iters, r.take(ts), m, r.history[-1] if r.history else None, cfg.control_hz)
                     r.history.append(rec)
                     checkpoint.append_jsonl(r.metrics, rec)
                 save(ts, done_iters)
-                t_mark = time.time()
+                t_mark = now  # the checkpoint's writing counts towards the next row
                 bar.update(completed=done_iters, info=f"env steps {float(np.asarray(ts.env_steps).mean()):.0f}, eval/success={succ.mean():.2f}")
         except KeyboardInterrupt:
             save(ts, done_iters)

@@ -87,6 +87,9 @@ class FlowPolicyConfig:
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"FlowPolicyConfig.{name}={v!r}: set it to a positive int.")
+        if self.cnn_strided > self.cnn_layers:
+            raise ValueError(f"FlowPolicyConfig.cnn_strided={self.cnn_strided} exceeds cnn_layers={self.cnn_layers}; "
+                             "lower cnn_strided or add layers.")
         if (self.action_loc is None) != (self.action_scale is None):
             raise ValueError("FlowPolicyConfig: give action_loc and action_scale together (or neither).")
         if self.action_loc is not None:

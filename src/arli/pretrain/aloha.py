@@ -57,11 +57,6 @@ class AlohaBCConfig:
     seed: int = 0
     """Initialisation and shuffling."""
 
-    def __post_init__(self):
-        if not 1 <= self.cnn_strided <= self.cnn_layers:
-            raise ValueError(f"AlohaBCConfig.cnn_strided={self.cnn_strided} must lie in 1..cnn_layers={self.cnn_layers}; "
-                             "lower cnn_strided or add layers")
-
 
 def chunk_dataset(frames: dict, H: int) -> dict:
     """Frames of `aloha_dataset.load_dataset` -> {obs [M, S*S*3 + 14] (AlohaEnv.view's layout),
