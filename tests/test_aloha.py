@@ -148,7 +148,7 @@ def test_bad_actions_are_rejected(env):
 
 
 def test_ik_recovers_a_reachable_pose(env):
-    ik = aloha_script.JointIK(env.model)
+    ik = aloha_script.JointIK(env.model, max_iters=400)  # a cold solve 0.3 rad away: the plan's are warm
     rng = np.random.default_rng(0)
     for arm in (aloha_script.LEFT, aloha_script.RIGHT):
         q = aloha.START_ARM_POSE.copy()
@@ -189,6 +189,19 @@ def test_scripted_plan_replays_to_success(env, seed):
     assert ep.length < env.max_steps
     assert ep.state.shape == (ep.length, 14) and ep.qpos.shape == (ep.length, 23)
     np.testing.assert_allclose(ep.qpos[0, 16:23], aloha.sample_box_pose(seed))
+
+
+def test_plan_keeps_both_wrist_rolls_near_rest(env, plan):
+    """One mode of joint targets on both sides of the table: cube seeds 0 and 2 lie on opposite
+    sides of the right arm (plain damped least squares ended them at -pi/+pi and +pi/-pi); the right
+    arm's forearm roll and wrist rotate stay within a quarter turn of the rest posture's 0, and the
+    two plans differ by under 1 rad in every joint at every step."""
+    ik = aloha_script.JointIK(env.model)
+    other, _ = aloha_script.plan_to_joint_targets(ik, aloha.sample_box_pose(2))
+    for actions in (plan[0], other):
+        assert np.abs(actions[:, [10, 12]]).max() < np.pi / 2
+    assert np.abs(plan[0] - other).max() < 1.0, np.abs(plan[0] - other).max(0)
+    assert plan[1][80:].max() < 1e-4  # exact from the approach on (the pull's bias refined away)
 
 
 def test_plan_waypoints_are_validated():

@@ -72,6 +72,14 @@ class ScriptConfig:
     """Height of the right target frame relative to the cube centre when closing (m)."""
     horizon: int = 400
     """Length of the plan in steps (the env's episode length)."""
+    face_cube: bool = True
+    """Turn the right target frame about the world z axis to face the cube from the right arm's
+    base while it picks (ACT keeps it facing straight ahead). Facing ahead asks the arm for a gripper
+    yaw its waist does not give; near a level wrist only a quarter turn of forearm roll and wrist
+    rotate makes that yaw, and the half turn the demonstrations then take goes either way (+pi/-pi
+    or -pi/+pi, by the cube's side), which splits the action distribution in two."""
+    right_base_xy: tuple[float, float] = (0.469, 0.5)
+    """World (x, y) of the right arm's base (its waist axis), which `face_cube` turns about (m)."""
 
     def __post_init__(self):
         if self.horizon <= 360:
@@ -97,6 +105,10 @@ def transfer_plan(box_xyz: np.ndarray, start_left: tuple[np.ndarray, np.ndarray]
     box = np.asarray(box_xyz, np.float64)
     meet = np.asarray(config.meet_xyz, np.float64)
     pick_q = _axis_angle([0, 1, 0], config.pick_pitch_deg)
+    grasp_q = pick_q
+    if config.face_cube:  # the right frame's -x (the gripper's direction) towards the cube
+        dx, dy = box[:2] - np.asarray(config.right_base_xy)
+        grasp_q = _quat_mul(_axis_angle([0, 0, 1], np.rad2deg(np.arctan2(-dy, -dx))), pick_q)
     meet_left_q = _axis_angle([1, 0, 0], 90.0)
     level_q = np.array([1.0, 0, 0, 0])
     end = config.horizon
@@ -111,9 +123,9 @@ def transfer_plan(box_xyz: np.ndarray, start_left: tuple[np.ndarray, np.ndarray]
     ]
     right = [
         W(0, start_right[0], start_right[1], 0.0),  # rest
-        W(90, box + [0, 0, config.approach_height], pick_q, 1.0),  # above the cube, open
-        W(130, box + [0, 0, config.grasp_depth], pick_q, 1.0),  # down
-        W(170, box + [0, 0, config.grasp_depth], pick_q, 0.0),  # close
+        W(90, box + [0, 0, config.approach_height], grasp_q, 1.0),  # above the cube, open
+        W(130, box + [0, 0, config.grasp_depth], grasp_q, 1.0),  # down
+        W(170, box + [0, 0, config.grasp_depth], grasp_q, 0.0),  # close
         W(200, meet + [0.05, 0, 0], pick_q, 0.0),  # lift towards the meeting point
         W(220, meet, pick_q, 0.0),  # meet
         W(310, meet, pick_q, 1.0),  # let go
@@ -173,12 +185,21 @@ def link_to_tcp(arm: int, xyz: np.ndarray, quat: np.ndarray) -> tuple[np.ndarray
 
 
 class JointIK:
-    """Damped least-squares IK for the gripper links of the joint model (a kinematics-only MjData)."""
+    """Damped least-squares IK for the gripper links of the joint model (a kinematics-only MjData).
 
-    def __init__(self, model: mujoco.MjModel, damping: float = 1e-2, tol: float = 1e-6, max_iters: int = 30):
+    Each solve runs in two passes. The first also pulls the arm towards a rest posture
+    (`posture_weight`): where the wrist angle crosses zero, forearm roll and wrist rotate share
+    one axis and any opposite turn of the two leaves the gripper where it is, so plain damped least
+    squares drifts along that turn and ends a half turn away, at +pi/-pi or -pi/+pi depending
+    on the cube. The pull keeps both rolls near the rest posture's. The second pass is plain
+    damped least squares from there, so the solution's pose error does not carry the pull's bias.
+    """
+
+    def __init__(self, model: mujoco.MjModel, damping: float = 0.1, tol: float = 1e-6, max_iters: int = 100,
+                 posture_weight: float = 0.1):
         self.model, self.data = model, mujoco.MjData(model)
         self.body = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, n) for n in GRIPPER_BODY]
-        self.damping, self.tol, self.max_iters = damping, tol, max_iters
+        self.damping, self.tol, self.max_iters, self.posture_weight = damping, tol, max_iters, posture_weight
         self.lo, self.hi = model.jnt_range[:16, 0].copy(), model.jnt_range[:16, 1].copy()
 
     def pose(self, qpos16: np.ndarray, arm: int) -> tuple[np.ndarray, np.ndarray]:
@@ -188,12 +209,24 @@ class JointIK:
         mujoco.mj_kinematics(self.model, d)
         return d.xpos[self.body[arm]].copy(), d.xquat[self.body[arm]].copy()
 
-    def solve(self, qpos16: np.ndarray, arm: int, xyz: np.ndarray, quat: np.ndarray) -> tuple[np.ndarray, float]:
+    def solve(self, qpos16: np.ndarray, arm: int, xyz: np.ndarray, quat: np.ndarray,
+              rest: np.ndarray | None = None) -> tuple[np.ndarray, float]:
         """Joint angles `[6]` of `arm` that put its gripper link at (xyz, quat), from `qpos16`;
-        returns them and the final pose error (position m and rotation rad, 2-norm of both)."""
-        m, d, b, idx = self.model, self.data, self.body[arm], ARM_QPOS[arm]
+        returns them and the final pose error (position m and rotation rad, 2-norm of both).
+        `rest` (`[6]`, default the arm's joints in `aloha.START_ARM_POSE`) is the posture the first
+        pass is pulled towards."""
+        idx = ARM_QPOS[arm]
+        rest = aloha.START_ARM_POSE[idx] if rest is None else np.asarray(rest, np.float64)
         q = np.array(qpos16, np.float64)
         quat = np.asarray(quat, np.float64)
+        q, err = self._iterate(q, arm, xyz, quat, rest, self.posture_weight)
+        q, err = self._iterate(q, arm, xyz, quat, rest, 0.0)
+        return q[idx], err
+
+    def _iterate(self, q: np.ndarray, arm: int, xyz: np.ndarray, quat: np.ndarray, rest: np.ndarray,
+                 mu: float) -> tuple[np.ndarray, float]:
+        """Up to `max_iters` steps of min |J dq - e|^2 + damping^2 |dq|^2 + mu^2 |q + dq - rest|^2."""
+        m, d, b, idx = self.model, self.data, self.body[arm], ARM_QPOS[arm]
         jacp, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
         rot = np.zeros(3)
         err = np.inf
@@ -208,9 +241,10 @@ class JointIK:
                 break
             mujoco.mj_jacBody(m, d, jacp, jacr, b)
             J = np.concatenate([jacp[:, idx], jacr[:, idx]])  # [6, 6]
-            dq = J.T @ np.linalg.solve(J @ J.T + self.damping**2 * np.eye(6), e)
+            A = J.T @ J + (self.damping**2 + mu**2) * np.eye(6)
+            dq = np.linalg.solve(A, J.T @ e + mu**2 * (rest - q[idx]))
             q[idx] = np.clip(q[idx] + dq, self.lo[idx], self.hi[idx])
-        return q[idx], err
+        return q, err
 
 
 def plan_to_joint_targets(ik: JointIK, box_pose: np.ndarray, config: ScriptConfig = ScriptConfig()
