@@ -173,6 +173,20 @@ def test_train_bc_same_seed_same_params():
     assert any(not np.array_equal(x, y) for x, y in zip(_params(a), _params(c)))
 
 
+def test_bc_lr_decay_shrinks_the_late_steps():
+    """`lr_decay`: the same first step as the constant rate, then a cosine to 1%, so the last epoch
+    moves the parameters much less than the constant rate's last epoch does."""
+    obs, chunks = _linear_data(512)
+
+    def last_epoch_move(decay):
+        snaps = []
+        flow.train_bc(CFG, obs, chunks, seed=0, epochs=4, batch_size=64, lr=1e-2, lr_decay=decay, progress=False,
+                      on_epoch=lambda e, p: snaps.append(_params(p)))
+        return sum(float(np.abs(x - y).sum()) for x, y in zip(snaps[-1], snaps[-2]))
+
+    assert last_epoch_move(True) < 0.25 * last_epoch_move(False)
+
+
 def test_bc_loss_leaves_padded_chunk_positions_out():
     """Positions marked invalid (past an episode's end) are no regression target: the loss is the
     mean squared error over the valid positions only, whatever the padding asks for there."""

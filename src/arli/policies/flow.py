@@ -255,7 +255,12 @@ def _bc_batches(n: int, bs: int, shuffle_rng, epoch) -> jax.Array:
     return jax.random.permutation(jax.random.fold_in(shuffle_rng, epoch), n)[: nb * bs].reshape(nb, bs)
 
 
-def _bc_update(graphdef, lr, obs, chunks, mask, loss_rng, epoch, nb, carry, inp):
+def _bc_optimizer(lr: float, decay_steps: int) -> optax.GradientTransformation:
+    """Adam at `lr`, cosine-decayed to 1% of it over `decay_steps` Adam steps (0: constant)."""
+    return optax.adam(optax.cosine_decay_schedule(lr, decay_steps, alpha=0.01) if decay_steps else lr)
+
+
+def _bc_update(graphdef, opt, obs, chunks, mask, loss_rng, epoch, nb, carry, inp):
     """One Adam step of BC on the rows `idx`; step `step` of the epoch draws its flow noise and
     times from `fold_in(loss_rng, epoch * nb + step)`."""
     params, opt_state = carry
@@ -263,34 +268,34 @@ def _bc_update(graphdef, lr, obs, chunks, mask, loss_rng, epoch, nb, carry, inp)
     key = jax.random.fold_in(loss_rng, epoch * nb + step)
     loss_fn = lambda p: bc_loss(nnx.merge(graphdef, p), obs[idx], chunks[idx], key, mask[idx])
     loss, grads = jax.value_and_grad(loss_fn)(params)
-    updates, opt_state = optax.adam(lr).update(grads, opt_state, params)
+    updates, opt_state = _bc_optimizer(*opt).update(grads, opt_state, params)
     return (optax.apply_updates(params, updates), opt_state), loss
 
 
-@functools.partial(jax.jit, static_argnames=("graphdef", "lr", "bs"))
-def _bc_epoch(graphdef, params, opt_state, obs, chunks, mask, shuffle_rng, loss_rng, epoch, *, lr, bs):
+@functools.partial(jax.jit, static_argnames=("graphdef", "opt", "bs"))
+def _bc_epoch(graphdef, params, opt_state, obs, chunks, mask, shuffle_rng, loss_rng, epoch, *, opt, bs):
     """One shuffled epoch of Adam steps in a scan; module-level so equal setups share a compile."""
     batches = _bc_batches(obs.shape[0], bs, shuffle_rng, epoch)
     nb = batches.shape[0]
-    update = functools.partial(_bc_update, graphdef, lr, obs, chunks, mask, loss_rng, epoch, nb)
+    update = functools.partial(_bc_update, graphdef, opt, obs, chunks, mask, loss_rng, epoch, nb)
     (params, opt_state), losses = jax.lax.scan(update, (params, opt_state), (batches, jnp.arange(nb)))
     return params, opt_state, losses.mean()
 
 
-@functools.partial(jax.jit, static_argnames=("graphdef", "lr", "nb"), donate_argnums=1)
-def _bc_step(graphdef, carry, obs, chunks, mask, loss_rng, epoch, idx, step, *, lr, nb):
+@functools.partial(jax.jit, static_argnames=("graphdef", "opt", "nb"), donate_argnums=1)
+def _bc_step(graphdef, carry, obs, chunks, mask, loss_rng, epoch, idx, step, *, opt, nb):
     """`_bc_epoch`'s step `step` as its own program (image policies; see `train_bc`)."""
-    return _bc_update(graphdef, lr, obs, chunks, mask, loss_rng, epoch, nb, carry, (idx, step))
+    return _bc_update(graphdef, opt, obs, chunks, mask, loss_rng, epoch, nb, carry, (idx, step))
 
 
-def _bc_epoch_stepwise(graphdef, params, opt_state, obs, chunks, mask, shuffle_rng, loss_rng, epoch, *, lr, bs):
+def _bc_epoch_stepwise(graphdef, params, opt_state, obs, chunks, mask, shuffle_rng, loss_rng, epoch, *, opt, bs):
     """`_bc_epoch` with one program call per step: XLA on CPU runs convolutions inside a loop about
     9x slower than at a program's top level, so an image backbone trains step by step."""
     batches = _bc_batches(obs.shape[0], bs, shuffle_rng, epoch)
     nb = batches.shape[0]
     carry, losses = (params, opt_state), []
     for step in range(nb):
-        carry, loss = _bc_step(graphdef, carry, obs, chunks, mask, loss_rng, epoch, batches[step], step, lr=lr, nb=nb)
+        carry, loss = _bc_step(graphdef, carry, obs, chunks, mask, loss_rng, epoch, batches[step], step, opt=opt, nb=nb)
         losses.append(loss)
     return carry[0], carry[1], jnp.mean(jnp.stack(losses))
 
@@ -305,13 +310,15 @@ def train_bc(
     epochs: int,
     batch_size: int = 256,
     lr: float = 3e-4,
+    lr_decay: bool = False,
     progress: bool = True,
     on_epoch: Callable[[int, FlowPolicy], None] | None = None,
 ) -> tuple[FlowPolicy, list[float]]:
     """BC by flow matching with Adam (DESIGN.md §3); returns (policy, per-epoch mean losses).
 
     `mask [N, H]` marks the chunk positions that hold real actions (None: all); the others are left
-    out of the loss (`bc_loss`). `on_epoch(epoch, policy)` sees the policy after each epoch
+    out of the loss (`bc_loss`). `lr_decay` decays the learning rate by a cosine to 1% of `lr` over
+    the run's Adam steps (the last epochs refine what the first found). `on_epoch(epoch, policy)` sees the policy after each epoch
     (1-based), e.g. to keep snapshots of an early-stopped checkpoint.
     """
     obs, chunks = np.asarray(obs, np.float32), np.asarray(chunks, np.float32)
@@ -327,7 +334,8 @@ def train_bc(
     init_key, shuffle_rng, loss_rng = (jax.random.fold_in(root, i) for i in range(3))
     policy = FlowPolicy(config, rngs=nnx.Rngs(params=init_key))
     graphdef, params = nnx.split(policy)
-    opt_state = optax.adam(lr).init(params)
+    opt = (float(lr), epochs * (n // bs) if lr_decay else 0)
+    opt_state = _bc_optimizer(*opt).init(params)
     obs_d, chunks_d, mask_d = jnp.asarray(obs), jnp.asarray(chunks), jnp.asarray(mask)
 
     history: list[float] = []
@@ -337,7 +345,7 @@ def train_bc(
         for epoch in range(epochs):
             params, opt_state, loss = (_bc_epoch if config.image_shape is None else _bc_epoch_stepwise)(
                 graphdef, params, opt_state, obs_d, chunks_d, mask_d, shuffle_rng, loss_rng, epoch,
-                lr=lr, bs=bs,
+                opt=opt, bs=bs,
             )
             history.append(float(loss))
             bar.update(advance=1, info=f"loss={history[-1]:.4f}")

@@ -47,10 +47,13 @@ class AlohaBCConfig:
     cnn_strided: int = 3
     """Leading convolutions with stride 2 (64x64 -> 31 -> 15 -> 7 -> 5): about a sixth of the
     compute of one strided layer, which makes 30 epochs affordable on a CPU core."""
-    batch_size: int = 256
-    """BC minibatch."""
-    lr: float = 3e-4
-    """Adam learning rate."""
+    batch_size: int = 64
+    """BC minibatch (64: 0.037 s per Adam step on one CPU core, against 0.20 s for 256; more steps
+    for the same compute)."""
+    lr: float = 1e-3
+    """Adam learning rate (its peak)."""
+    lr_decay: bool = True
+    """Cosine decay of the learning rate to 1% over the run (`flow.train_bc`)."""
     normalize: bool = True
     """Run the flow on the joint targets standardised per dimension (the demonstrations' mean and
     std, `FlowPolicyConfig.action_loc/action_scale`): their stds span 0.01 to 2.5 rad."""
@@ -95,7 +98,8 @@ def train_base(demos: str | Path, config: AlohaBCConfig = AlohaBCConfig(), progr
         cnn_filters=config.cnn_filters, cnn_layers=config.cnn_layers, cnn_features=config.cnn_features, cnn_strided=config.cnn_strided, **affine,
     )
     policy, losses = flow.train_bc(pc, data["obs"], data["actions"], mask=data["mask"], seed=config.seed,
-                                   epochs=config.epochs, batch_size=config.batch_size, lr=config.lr, progress=progress)
+                                   epochs=config.epochs, batch_size=config.batch_size, lr=config.lr,
+                                   lr_decay=config.lr_decay, progress=progress)
     meta = {"env": "aloha/transfer_cube", "demos": str(demos), "demo_episodes": int(np.unique(data["episode"]).size),
             "demo_samples": int(data["obs"].shape[0]), "bc_loss": [float(x) for x in losses],
             "bc": dataclasses.asdict(config), "wall_s": time.time() - t0}
