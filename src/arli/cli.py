@@ -27,8 +27,8 @@ class TrainBase:
     """Where to write the policy file."""
     seed: int = 0
     """Seed of demonstrations, initialisation and shuffling."""
-    epochs: int = 20
-    """BC epochs."""
+    epochs: int | None = None
+    """BC epochs (default: the task's recipe, toy 20, aloha/transfer_cube 60)."""
     demos: str = "runs/aloha/demos_scripted"
     """aloha/transfer_cube: the LeRobotDataset folder of `benchmarks/aloha_demos.py`."""
     num_envs: int = 256
@@ -164,7 +164,7 @@ def _train_base(a: TrainBase) -> None:
 
         if not Path(a.demos, "meta", "info.json").exists():
             raise ConfigError(f"no demonstrations in {a.demos}; collect them with `python benchmarks/aloha_demos.py --root {a.demos}`")
-        policy, meta = aloha.train_base(a.demos, aloha.AlohaBCConfig(epochs=a.epochs, seed=a.seed))
+        policy, meta = aloha.train_base(a.demos, aloha.AlohaBCConfig(seed=a.seed, **({} if a.epochs is None else {"epochs": a.epochs})))
         flow.save_policy(a.out, policy, meta)
         print(f"wrote {a.out}: {meta['demo_samples']} BC samples from {meta['demo_episodes']} episodes, "
               f"final BC loss {meta['bc_loss'][-1]:.4f}")
@@ -173,7 +173,7 @@ def _train_base(a: TrainBase) -> None:
         raise ConfigError(f"train-base builds the toy and Aloha base policies; for {a.env!r} use `arli pretrain {a.env}`")
     from arli.pretrain.toy import train_toy_base
 
-    policy, meta = train_toy_base(seed=a.seed, num_envs=a.num_envs, episodes=a.episodes, epochs=a.epochs)
+    policy, meta = train_toy_base(seed=a.seed, num_envs=a.num_envs, episodes=a.episodes, epochs=20 if a.epochs is None else a.epochs)
     flow.save_policy(a.out, policy, meta)
     print(f"wrote {a.out}: {meta['demo_samples']} BC samples, final BC loss {meta['bc_loss'][-1]:.4f}")
 

@@ -29,10 +29,13 @@ class AlohaBCConfig:
     """Chunk length (the paper's H = 50)."""
     num_steps: int = 10
     """Euler steps of the sampler (the paper: 10)."""
-    epochs: int = 30
+    epochs: int = 60
     """BC epochs over every frame's chunk."""
-    hidden: int = 256
-    """Width of the backbone and expert MLPs."""
+    hidden: int = 1024
+    """Width of the backbone and expert MLPs. The expert must be wider than the chunk (H x 14 = 700
+    values): flow matching asks it to cancel the noise it is given in every direction of the chunk,
+    and a 256-wide expert can cancel at most 256 of the 700 (measured: a quarter to a half of the
+    noise then passes through to the sampled chunk)."""
     depth: int = 3
     """Hidden layers of each MLP."""
     context_dim: int = 128
@@ -120,7 +123,8 @@ def model_card(meta: dict, base: dict) -> str:
   {meta.get('demo_samples')} chunks of H = {bc.get('H')} joint targets, the positions past an episode's end masked.
 - Policy: image flow policy; `encode` = CNN ({bc.get('cnn_layers')} x {bc.get('cnn_filters')} filters, 64x64 `top` image)
   ({bc.get('cnn_strided', 1)} leading stride-2 layers) with the joint state, {bc.get('depth')} x {bc.get('hidden')} MLP; `denoise` = flow expert, {bc.get('num_steps')} Euler steps.
-- BC: {bc.get('epochs')} epochs, batch {bc.get('batch_size')}, lr {bc.get('lr')}; final loss {float(np.round(meta.get('bc_loss', [np.nan])[-1], 4))}.
+- BC: {bc.get('epochs')} epochs, batch {bc.get('batch_size')}, lr {bc.get('lr')}{' (cosine-decayed to 1%)' if bc.get('lr_decay') else ''};
+  final loss {float(np.round(meta.get('bc_loss', [np.nan])[-1], 4))}; {meta.get('wall_s', 0) / 60:.0f} min on one CPU core.
 - Success over {base.get('episodes')} episodes per cell under the conditions finetuning starts from
   (preset `{base.get('preset')}`, e = {base.get('e')}, H = {base.get('H')}, first chunk `{base.get('first_chunk')}`):
 
