@@ -49,7 +49,7 @@ class AlohaBCConfig:
     """The CNN's feature vector."""
     cnn_strided: int = 3
     """Leading convolutions with stride 2 (64x64 -> 31 -> 15 -> 7 -> 5): about a sixth of the
-    compute of one strided layer, which makes 30 epochs affordable on a CPU core."""
+    compute of one strided layer, which makes tens of epochs affordable on a CPU core."""
     batch_size: int = 64
     """BC minibatch (64: 0.037 s per Adam step on one CPU core, against 0.20 s for 256; more steps
     for the same compute)."""
@@ -59,7 +59,7 @@ class AlohaBCConfig:
     """Cosine decay of the learning rate to 1% over the run (`flow.train_bc`)."""
     normalize: bool = True
     """Run the flow on the joint targets standardised per dimension (the demonstrations' mean and
-    std, `FlowPolicyConfig.action_loc/action_scale`): their stds span 0.01 to 2.5 rad."""
+    std, `FlowPolicyConfig.action_loc/action_scale`): their stds span 0.01 to 0.41 rad."""
     seed: int = 0
     """Initialisation and shuffling."""
 
