@@ -52,7 +52,7 @@ def box_pose(seed: int) -> np.ndarray:
 def ee_episode(m, seed: int) -> int:
     """Highest reward stage of the plan played through the mocap bodies of the end-effector scene."""
     from arli.envs.aloha import gripper_to_finger, stage_geoms, stage_of
-    from arli.pretrain.aloha_script import interpolate, transfer_plan
+    from arli.pretrain.aloha_script import ScriptConfig, interpolate, transfer_plan
 
     d = mujoco.MjData(m)
     box = box_pose(seed)
@@ -63,7 +63,8 @@ def ee_episode(m, seed: int) -> int:
     d.ctrl[:] = [0.021, -0.021, 0.021, -0.021]
     mujoco.mj_forward(m, d)
     ident = np.array([1.0, 0, 0, 0])
-    left, right = transfer_plan(box[:3], (np.array(MOCAP_LEFT), ident), (np.array(MOCAP_RIGHT), ident))
+    left, right = transfer_plan(box[:3], (np.array(MOCAP_LEFT), ident), (np.array(MOCAP_RIGHT), ident),
+                                ScriptConfig(face_cube=False))  # ACT's plan as it is
     (lx, lq, lg), (rx, rq, rg) = interpolate(left, 400), interpolate(right, 400)
     geoms = stage_geoms(m)
     n_sub = int(round(0.02 / m.opt.timestep))

@@ -5,7 +5,9 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shlex
 import subprocess
+import sys
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -91,9 +93,16 @@ def git_commit() -> str | None:
         return None
 
 
+def command_line() -> str:
+    """This process's command line (the program's file name, then its arguments), shell-quoted."""
+    return shlex.join([Path(sys.argv[0]).name, *sys.argv[1:]])
+
+
 def config_record(cfg: Any) -> dict:
-    """The resolved config with the package version and git commit (saved in every run dir)."""
-    return {"arli_version": arli.__version__, "git_commit": git_commit(), "config": dataclasses.asdict(cfg)}
+    """The resolved config with the package version, git commit and the command that made it
+    (saved in every run dir)."""
+    return {"arli_version": arli.__version__, "git_commit": git_commit(), "command": command_line(),
+            "config": dataclasses.asdict(cfg)}
 
 
 def save(path: str | Path, tree: Any, meta: dict, config: Any = None) -> None:

@@ -159,12 +159,13 @@ def _compare(args: list[str]) -> None:
 def _train_base(a: TrainBase) -> None:
     from arli.policies import flow
 
+    epochs = {} if a.epochs is None else {"epochs": a.epochs}  # None: the task's own default
     if a.env == "aloha/transfer_cube":
         from arli.pretrain import aloha
 
         if not Path(a.demos, "meta", "info.json").exists():
             raise ConfigError(f"no demonstrations in {a.demos}; collect them with `python benchmarks/aloha_demos.py --root {a.demos}`")
-        policy, meta = aloha.train_base(a.demos, aloha.AlohaBCConfig(seed=a.seed, **({} if a.epochs is None else {"epochs": a.epochs})))
+        policy, meta = aloha.train_base(a.demos, aloha.AlohaBCConfig(seed=a.seed, **epochs))
         flow.save_policy(a.out, policy, meta)
         print(f"wrote {a.out}: {meta['demo_samples']} BC samples from {meta['demo_episodes']} episodes, "
               f"final BC loss {meta['bc_loss'][-1]:.4f}")
@@ -173,7 +174,7 @@ def _train_base(a: TrainBase) -> None:
         raise ConfigError(f"train-base builds the toy and Aloha base policies; for {a.env!r} use `arli pretrain {a.env}`")
     from arli.pretrain.toy import train_toy_base
 
-    policy, meta = train_toy_base(seed=a.seed, num_envs=a.num_envs, episodes=a.episodes, epochs=20 if a.epochs is None else a.epochs)
+    policy, meta = train_toy_base(seed=a.seed, num_envs=a.num_envs, episodes=a.episodes, **epochs)
     flow.save_policy(a.out, policy, meta)
     print(f"wrote {a.out}: {meta['demo_samples']} BC samples, final BC loss {meta['bc_loss'][-1]:.4f}")
 

@@ -453,6 +453,7 @@ def _summary(run: _Run, batch: list[str], digest: str, wall_s: float, num_update
     h = run.history
     return {
         "method": run.cfg.method,
+        "command": checkpoint.command_line(),
         "seeds": list(run.cfg.seeds),
         "env_steps": int(h[-1]["env_steps_mean"]),
         "final_success": h[-1]["eval/success"],

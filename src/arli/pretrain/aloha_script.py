@@ -41,6 +41,8 @@ LEFT, RIGHT = 0, 1
 ARM_QPOS = (np.arange(0, 6), np.arange(8, 14))
 """qpos (= dof) indices of each arm's 6 joints."""
 GRIPPER_BODY = ("vx300s_left/gripper_link", "vx300s_right/gripper_link")
+BASE_BODY = ("vx300s_left", "vx300s_right")
+"""Each arm's base body (its waist turns about the base's z axis)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,9 +79,8 @@ class ScriptConfig:
     base while it picks (ACT keeps it facing straight ahead). Facing ahead asks the arm for a gripper
     yaw its waist does not give; near a level wrist only a quarter turn of forearm roll and wrist
     rotate makes that yaw, and the half turn the demonstrations then take goes either way (+pi/-pi
-    or -pi/+pi, by the cube's side), which splits the action distribution in two."""
-    right_base_xy: tuple[float, float] = (0.469, 0.5)
-    """World (x, y) of the right arm's base (its waist axis), which `face_cube` turns about (m)."""
+    or -pi/+pi, by the cube's side), which splits the action distribution in two. Needs the right
+    arm's base position (`transfer_plan(right_base_xy=...)`, `JointIK.base_xy`)."""
 
     def __post_init__(self):
         if self.horizon <= 360:
@@ -99,15 +100,20 @@ def _axis_angle(axis, deg: float) -> np.ndarray:
 
 
 def transfer_plan(box_xyz: np.ndarray, start_left: tuple[np.ndarray, np.ndarray], start_right: tuple[np.ndarray, np.ndarray],
-                  config: ScriptConfig = ScriptConfig()) -> tuple[list[Waypoint], list[Waypoint]]:
+                  config: ScriptConfig = ScriptConfig(), right_base_xy: np.ndarray | None = None
+                  ) -> tuple[list[Waypoint], list[Waypoint]]:
     """(left, right) target-frame waypoints for a cube at `box_xyz`; `start_*` = (xyz, quat) of each
-    arm's target frame at reset (`link_to_tcp` of the gripper link)."""
+    arm's target frame at reset (`link_to_tcp` of the gripper link); `right_base_xy` = world (x, y)
+    of the right arm's base, which `config.face_cube` turns the pick pose about."""
     box = np.asarray(box_xyz, np.float64)
     meet = np.asarray(config.meet_xyz, np.float64)
     pick_q = _axis_angle([0, 1, 0], config.pick_pitch_deg)
     grasp_q = pick_q
     if config.face_cube:  # the right frame's -x (the gripper's direction) towards the cube
-        dx, dy = box[:2] - np.asarray(config.right_base_xy)
+        if right_base_xy is None:
+            raise ValueError("ScriptConfig.face_cube needs right_base_xy (JointIK.base_xy[RIGHT]); "
+                             "pass it or use ScriptConfig(face_cube=False)")
+        dx, dy = box[:2] - np.asarray(right_base_xy)
         grasp_q = _quat_mul(_axis_angle([0, 0, 1], np.rad2deg(np.arctan2(-dy, -dx))), pick_q)
     meet_left_q = _axis_angle([1, 0, 0], 90.0)
     level_q = np.array([1.0, 0, 0, 0])
@@ -201,6 +207,9 @@ class JointIK:
         self.body = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, n) for n in GRIPPER_BODY]
         self.damping, self.tol, self.max_iters, self.posture_weight = damping, tol, max_iters, posture_weight
         self.lo, self.hi = model.jnt_range[:16, 0].copy(), model.jnt_range[:16, 1].copy()
+        mujoco.mj_kinematics(model, self.data)
+        self.base_xy = [self.data.xpos[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, n), :2].copy() for n in BASE_BODY]
+        """World (x, y) of each arm's base."""
 
     def pose(self, qpos16: np.ndarray, arm: int) -> tuple[np.ndarray, np.ndarray]:
         """(xyz, quat) of an arm's gripper link for the 16 robot joint positions."""
@@ -219,7 +228,7 @@ class JointIK:
         rest = aloha.START_ARM_POSE[idx] if rest is None else np.asarray(rest, np.float64)
         q = np.array(qpos16, np.float64)
         quat = np.asarray(quat, np.float64)
-        q, err = self._iterate(q, arm, xyz, quat, rest, self.posture_weight)
+        q, _ = self._iterate(q, arm, xyz, quat, rest, self.posture_weight)
         q, err = self._iterate(q, arm, xyz, quat, rest, 0.0)
         return q[idx], err
 
@@ -253,7 +262,7 @@ def plan_to_joint_targets(ik: JointIK, box_pose: np.ndarray, config: ScriptConfi
     `[T, 2]` (left, right). Gripper targets are the plan's, the arm targets the IK solutions."""
     q = aloha.START_ARM_POSE.copy()
     starts = [link_to_tcp(arm, *ik.pose(q, arm)) for arm in (LEFT, RIGHT)]
-    plans = transfer_plan(box_pose[:3], starts[LEFT], starts[RIGHT], config)
+    plans = transfer_plan(box_pose[:3], starts[LEFT], starts[RIGHT], config, ik.base_xy[RIGHT])
     T = config.horizon
     targets = [interpolate(p, T) for p in plans]
     actions = np.zeros((T, aloha.ACTION_DIM), np.float32)
