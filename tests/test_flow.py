@@ -160,6 +160,40 @@ def test_bc_keeps_both_modes_of_a_bimodal_dataset():
     assert 0.3 < frac_pos < 0.7, frac_pos  # no mode collapse, no averaging to 0
 
 
+def test_action_prediction_lands_on_chunks_wider_than_the_expert():
+    """A 16-wide expert, 64-value chunks that lie on a 3-dim set: predicting the velocity leaves
+    most of the sampler's noise in the chunk, predicting the clean chunk does not."""
+    M = 0.5 * np.random.default_rng(99).standard_normal((3, 64)).astype(np.float32)
+
+    def data(n, seed):
+        o = np.random.default_rng(seed).standard_normal((n, 3)).astype(np.float32)
+        return o, (o @ M).reshape(n, 16, 4)
+
+    (obs, chunks), (ot, ct) = data(2048, 0), data(256, 1)
+    ws = jax.random.normal(jax.random.key(1), (256, 16, 4))
+    err = {}
+    for prediction in flow.PREDICTIONS:
+        cfg = flow.FlowPolicyConfig(obs_dim=3, action_dim=4, H=16, hidden=16, depth=2, context_dim=8, prediction=prediction)
+        pol, _ = flow.train_bc(cfg, obs, chunks, seed=0, epochs=30, lr=3e-3, progress=False)
+        s = jax.jit(jax.vmap(flow.sample, in_axes=(None, 0, 0)))(pol, ot, ws)
+        err[prediction] = float(jnp.mean((s - ct) ** 2)) / float(ct.var())
+    assert err["action"] < 0.5 and err["velocity"] > 2 * err["action"], err
+    with pytest.raises(ValueError, match="prediction"):
+        flow.FlowPolicyConfig(obs_dim=3, action_dim=2, prediction="noise")
+
+
+def test_action_prediction_velocity_is_the_chunk_minus_x_over_the_time_left():
+    cfg = flow.FlowPolicyConfig(obs_dim=3, action_dim=2, H=4, hidden=32, depth=2, context_dim=16, prediction="action")
+    pol = _policy(cfg)
+    ctx, x = pol.encode(jnp.ones(3)), jax.random.normal(jax.random.key(0), (4, 2))
+    clean = pol.expert(jnp.concatenate([ctx, x.reshape(-1), flow.time_features(0.3)])).reshape(4, 2)
+    np.testing.assert_allclose(pol.velocity(ctx, x, 0.3), (clean - x) / 0.7, rtol=1e-5, atol=1e-6)
+    # the last Euler step lands on the predicted chunk itself
+    np.testing.assert_allclose(x + 0.1 * pol.velocity(ctx, x, 0.9),
+                               pol.expert(jnp.concatenate([ctx, x.reshape(-1), flow.time_features(0.9)])).reshape(4, 2),
+                               rtol=1e-4, atol=1e-5)
+
+
 def test_train_bc_same_seed_same_params():
     obs, chunks = _linear_data(300)
 

@@ -35,6 +35,8 @@ ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
 }
 _TIME_FREQS = 2.0 ** np.arange(4)  # time features: tau, sin/cos(pi f tau)
 TIME_DIM = 1 + 2 * len(_TIME_FREQS)
+PREDICTIONS = ("velocity", "action")
+MIN_REMAINING = 0.05  # "action" prediction: 1 - tau is floored here when the chunk becomes a velocity
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,6 +77,13 @@ class FlowPolicyConfig:
     Chunks, BC targets and RTC's committed actions are in the env's units outside the flow."""
     action_scale: tuple[float, ...] | None = None
     """Per-dimension action scale (> 0), with `action_loc`."""
+    prediction: str = "velocity"
+    """What the action expert outputs: "velocity" (`A - w`, RTC's Kinetix policies) or "action"
+    (the clean chunk `A_hat`, turned into the velocity `(A_hat - x_tau) / (1 - tau)`). Both train
+    on the same velocity loss and sample by the same Euler steps. "action" suits chunks larger
+    than the expert's width: a velocity must carry the noise `w` in every direction of the chunk
+    (H x A of them), which an expert narrower than that cannot pass through, while a clean chunk
+    lies close to a low-dimensional set."""
 
     def __post_init__(self):
         if self.image_shape is not None:
@@ -99,6 +108,8 @@ class FlowPolicyConfig:
                     or min(self.action_scale) <= 0:
                 raise ValueError(f"FlowPolicyConfig: action_loc and action_scale need {self.action_dim} values, "
                                  "the scales > 0.")
+        if self.prediction not in PREDICTIONS:
+            raise ValueError(f"FlowPolicyConfig.prediction={self.prediction!r}: choose one of {list(PREDICTIONS)}.")
         if self.activation not in ACTIVATIONS:
             raise ValueError(
                 f"FlowPolicyConfig.activation={self.activation!r}: choose one of "
@@ -156,13 +167,18 @@ class FlowPolicy(nnx.Module):
         return self.backbone(obs)
 
     def velocity(self, context: jax.Array, x: jax.Array, tau: jax.Array | float) -> jax.Array:
-        """Action expert: `(context [..., C], x [..., H, A], tau [...]) -> v [..., H, A]`."""
+        """Action expert: `(context [..., C], x [..., H, A], tau [...]) -> v [..., H, A]` (from the
+        predicted clean chunk if `config.prediction == "action"`)."""
         c = self.config
         batch = x.shape[:-2]
         tf = jnp.broadcast_to(time_features(tau), batch + (TIME_DIM,))
         context = jnp.broadcast_to(context, batch + context.shape[-1:])
         h = jnp.concatenate([context, x.reshape(batch + (c.H * c.action_dim,)), tf], axis=-1)
-        return self.expert(h).reshape(batch + (c.H, c.action_dim))
+        out = self.expert(h).reshape(batch + (c.H, c.action_dim))
+        if c.prediction == "velocity":
+            return out
+        remaining = jnp.maximum(1.0 - jnp.broadcast_to(jnp.asarray(tau, x.dtype), batch), MIN_REMAINING)
+        return (out - x) / remaining[..., None, None]
 
 
 def denoise(

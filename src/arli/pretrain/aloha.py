@@ -38,6 +38,8 @@ class AlohaBCConfig:
     noise then passes through to the sampled chunk)."""
     depth: int = 3
     """Hidden layers of each MLP."""
+    prediction: str = "velocity"
+    """What the expert outputs (`FlowPolicyConfig.prediction`)."""
     context_dim: int = 128
     """Backbone output the expert conditions on."""
     cnn_filters: int = 16
@@ -98,7 +100,7 @@ def train_base(demos: str | Path, config: AlohaBCConfig = AlohaBCConfig(), progr
     pc = flow.FlowPolicyConfig(
         obs_dim=data["obs"].shape[1], action_dim=data["actions"].shape[2], H=config.H, hidden=config.hidden,
         depth=config.depth, context_dim=config.context_dim, num_steps=config.num_steps, image_shape=(size, size, 3),
-        cnn_filters=config.cnn_filters, cnn_layers=config.cnn_layers, cnn_features=config.cnn_features, cnn_strided=config.cnn_strided, **affine,
+        cnn_filters=config.cnn_filters, cnn_layers=config.cnn_layers, cnn_features=config.cnn_features, cnn_strided=config.cnn_strided, prediction=config.prediction, **affine,
     )
     policy, losses = flow.train_bc(pc, data["obs"], data["actions"], mask=data["mask"], seed=config.seed,
                                    epochs=config.epochs, batch_size=config.batch_size, lr=config.lr,
