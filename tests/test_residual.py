@@ -99,12 +99,14 @@ def test_residual_method_trains(tmp_path):
     actor leaves its zero start, the temperature stays put, and every executed edit is bounded."""
     cfg = dataclasses.replace(
         presets.get_preset("debug_toy"), method="residual",
-        residual_sac=dataclasses.replace(residual.PAPER_KINETIX_RESIDUAL_SAC, hidden=16, depth=1, num_critics=2, utd=1,
+        residual_sac=dataclasses.replace(residual.PAPER_KINETIX_RESIDUAL_SAC, hidden=16, depth=1, num_critics=2, utd=0.5,
                                          batch_size=32, actor_lr=1e-3),
     )
     out = train.finetune(cfg, tmp_path / "res", progress=False)
     assert out["method"] == "residual"
     rows = [__import__("json").loads(line) for line in (tmp_path / "res" / "metrics.jsonl").read_text().splitlines()]
+    # debug_toy: 2 envs x e = 4 per-step transitions a cycle, half a gradient step each
+    assert out["updates"] == rows[-1]["iteration"] * 4 > 0
     trained = [r for r in rows if "actor/loss" in r]
     assert trained and all(v == 1.0 for r in trained for v in r["actor/temperature"])  # one value per seed
     assert all(v == 0.0 for r in trained for v in r["actor/entropy"])

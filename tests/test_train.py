@@ -260,3 +260,11 @@ def test_sampled_noise_evaluation_is_added_beside_the_mean_one(tmp_path):
     again = train.evaluate_run(tmp_path / "both", cfg.eval_episodes, reproduce=True)
     assert again["eval/success"] == recs[-1]["eval/success"] == both["final_success"]
     assert again["eval/success_sampled"] == recs[-1]["eval/success_sampled"] == both["final_success_sampled"]
+
+
+
+def test_a_fractional_utd_spreads_the_gradient_steps_over_cycles():
+    """(a run's own count: `test_residual.py::test_residual_method_trains`)"""
+    assert [train.updates_per_cycle(u, n) for u, n in ((2, 8), (0.08, 25), (0.25, 8), (0.01, 25))] == [16, 2, 2, 1]
+    with pytest.raises(ValueError, match="utd"):
+        dataclasses.replace(CFG.sac, utd=0)

@@ -116,15 +116,19 @@ PRESETS: dict[str, FinetuneConfig] = {
         buffer_capacity=10_000,
     ),
     # AlohaTransferCube on 2 CPU cores: the paper's timing, networks of 3 x 128 with a CNN of 4 x 16
-    # filters, 2 critics, UTD 2, batch 128, 400 warm-up transitions, 20 evaluation episodes;
-    # reported beside paper_aloha, never for it.
+    # filters whose first two convolutions have stride 2 (half the update time of one), 2 critics,
+    # UTD 2, batch 128, 400 warm-up transitions, 50 evaluation episodes. Residual RL acts every env
+    # step, 25 transitions per chunk: UTD 0.08 gives it the same 2 gradient steps per cycle as the
+    # noise-space methods (UTD 1 would cost 12x their compute), and an actor lr of 1e-4 (as
+    # cpu_toy) moves its residual within that budget. Reported beside paper_aloha, never for it.
     "cpu_aloha": FinetuneConfig(
         env="aloha/transfer_cube", timing=Timing(H=50, e=25, d=20, d_rl=10), noise=dsrl.PAPER_ALOHA_NOISE,
         rtc=RTCConfig("exp", 10.0),
-        sac=dataclasses.replace(dsrl.PAPER_ALOHA_SAC, num_critics=2, utd=2, batch_size=128, encoder_filters=16),
-        residual_sac=dataclasses.replace(residual.PAPER_ALOHA_RESIDUAL_SAC, num_critics=2, utd=1, batch_size=128,
-                                         encoder_filters=16),
-        gamma=0.999, num_envs=1, env_steps=40_000, warmup_transitions=400, eval_every=10_000, eval_episodes=20,
+        sac=dataclasses.replace(dsrl.PAPER_ALOHA_SAC, num_critics=2, utd=2, batch_size=128, encoder_filters=16,
+                                encoder_strided=2),
+        residual_sac=dataclasses.replace(residual.PAPER_ALOHA_RESIDUAL_SAC, num_critics=2, utd=0.08, batch_size=128,
+                                         encoder_filters=16, encoder_strided=2, actor_lr=1e-4),
+        gamma=0.999, num_envs=1, env_steps=40_000, warmup_transitions=400, eval_every=10_000, eval_episodes=50,
         buffer_capacity=4_000, seeds=(0, 1, 2),
     ),
     # The toy task on 2 CPU cores: 2 critics, 2x128 nets, UTD 2, 8 envs per seed.

@@ -364,6 +364,12 @@ def _open_runs(runs: list[_Run], template: TrainState, resume: bool, digest: str
     return jax.tree_util.tree_map(lambda *x: jnp.concatenate(x).copy(), *parts), done.pop()
 
 
+def updates_per_cycle(utd: float, transitions: int) -> int:
+    """SAC gradient steps after each cycle of `transitions` new transitions: `utd` per transition,
+    rounded to the nearest int and at least 1."""
+    return max(1, round(utd * transitions))
+
+
 def finetune_batch(cfgs, run_dirs, resume: bool = False, progress: bool = True) -> list[dict]:
     """Finetune several methods of equal shapes (`batch_groups`) and all their seeds in one compiled
     program; each method keeps its own run directory (config, metrics, checkpoint, summary), exactly
@@ -373,7 +379,7 @@ def finetune_batch(cfgs, run_dirs, resume: bool = False, progress: bool = True) 
     env, spec, policy, seeds, rtc_scale = setup_batch(cfgs)
     S = len(cfg.seeds)
     runs = [_Run(c, Path(d), slice(i * S, (i + 1) * S)) for i, (c, d) in enumerate(zip(cfgs, run_dirs))]
-    num_updates = sac_config(cfg).utd * cfg.num_envs * spec.transitions_per_cycle
+    num_updates = updates_per_cycle(sac_config(cfg).utd, cfg.num_envs * spec.transitions_per_cycle)
     warm_j, train_j, eval_j = block_programs(env, spec, policy, cfg.num_envs, num_updates, cfg.eval_episodes, seeds,
                                              rtc_scale)
     eval_key = lambda i: _eval_keys(seeds, i)

@@ -74,8 +74,10 @@ class SACConfig:
     """Start the actor's output layer at zero (residual RL, DESIGN §6)."""
     batch_size: int = 256
     """Minibatch size of one gradient step."""
-    utd: int = 20
-    """Gradient steps per (chunk) transition; used by the training loop, not by `update`."""
+    utd: float = 20
+    """Gradient steps per (chunk) transition; used by the training loop, not by `update`. A
+    fraction below 1 spreads the steps out (0.08: 2 per cycle of 25 per-step transitions); the
+    loop rounds its steps per cycle to the nearest int, at least 1."""
     critic_scores: Literal["action", "executed"] = "action"
     """What the critic scores: Q(obs, action), or for residual RL (DESIGN section 6) the executed
     action: Q(s, a_base + a_res) where obs = (s, a_base) ends with the base action."""
@@ -130,7 +132,7 @@ class SACConfig:
             f"log_std_min={self.log_std_min} must be < log_std_max={self.log_std_max}",
         )
         need(self.batch_size >= 1, f"batch_size must be >= 1, got {self.batch_size}")
-        need(self.utd >= 1, f"utd must be >= 1, got {self.utd}")
+        need(self.utd > 0, f"utd must be > 0, got {self.utd}")
         need(self.critic_scores in ("action", "executed"), f"critic_scores must be 'action' or 'executed', got {self.critic_scores!r}")
         need(self.actor in ("gaussian", "deterministic"), f"actor must be 'gaussian' or 'deterministic', got {self.actor!r}")
         need(self.explore_std >= 0 and self.noise_clip >= 0,

@@ -123,7 +123,7 @@ def due(cfg: LearnerConfig, p: Progress) -> tuple[str, int]:
         if p.offline_steps < cfg.offline_steps:
             return "offline", cfg.offline_steps - p.offline_steps
         return "online", 0  # the offline phase is over: the online phase begins now
-    return "online", max(0, cfg.sac.utd * (p.transitions - p.online_start) - p.online_steps)
+    return "online", max(0, int(cfg.sac.utd * (p.transitions - p.online_start)) - p.online_steps)
 
 
 ADD_ROWS = 64
