@@ -108,7 +108,7 @@ def main() -> None:
     p.add_argument("--env-steps", type=int, default=100_000)
     p.add_argument("--eval-every", type=int, default=None)
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    p.add_argument("--utd", type=int, default=None)
+    p.add_argument("--utd", type=float, default=None)
     p.add_argument("--num-critics", type=int, default=None)
     p.add_argument("--buffer-capacity", type=int, default=None)
     p.add_argument("--workers", type=int, default=2)

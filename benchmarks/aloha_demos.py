@@ -5,7 +5,7 @@
 
 For cube seeds 0, 1, ...: the pick-and-transfer plan is converted to joint targets by inverse
 kinematics (`arli.pretrain.aloha_script`) and replayed in `AlohaEnv` until success (stage 4) or the
-400-step time-out; each frame's 64x64 `top` image is rendered on demand from the positions the
+400-step time-out (each seed's plan varied by `--vary`, as human demonstrations differ); each frame's 64x64 `top` image is rendered on demand from the positions the
 observation carries. Successful episodes are written (`arli.pretrain.aloha_dataset`) until
 `--episodes` of them exist; failures are counted, not written. Each plan is also replayed to its end
 (400 steps, ignoring the stage-4 termination) to check the cube ends up held by the left gripper
@@ -48,6 +48,9 @@ def main(argv=None) -> None:
     p.add_argument("--max-attempts", type=int, default=200, help="seeds to try at most")
     p.add_argument("--root", default="runs/aloha/demos_scripted", help="dataset folder (must be new or empty)")
     p.add_argument("--stats", default="results/aloha/demos_stats.json")
+    p.add_argument("--vary", type=float, default=1.0,
+                   help="how much each episode's plan differs (aloha_script.vary: meeting point, approach height, pace; "
+                        "0: ACT's one plan), drawn from the cube seed")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset folder")
     args = p.parse_args(argv)
 
@@ -60,7 +63,8 @@ def main(argv=None) -> None:
         if len(records) >= args.episodes:
             break
         t0 = time.perf_counter()
-        actions, ik_err = aloha_script.plan_to_joint_targets(ik, aloha.sample_box_pose(seed))
+        plan = aloha_script.vary(aloha_script.ScriptConfig(), np.random.default_rng([seed, 1]), args.vary)
+        actions, ik_err = aloha_script.plan_to_joint_targets(ik, aloha.sample_box_pose(seed), plan)
         t1 = time.perf_counter()
         ep = aloha_script.replay(env, seed, actions)
         full = transferred(env, seed, actions)
@@ -91,6 +95,7 @@ def main(argv=None) -> None:
         "machine": {"cores": os.cpu_count(), "affinity": sorted(os.sched_getaffinity(0)), "load_average": os.getloadavg()},
         "dataset": {"root": args.root, "format": f"LeRobotDataset {info['codebase_version']} (parquet, PNG image column)",
                     "episodes": info["total_episodes"], "frames": info["total_frames"], "bytes": size},
+        "vary": args.vary,
         "attempts": len(outcomes),
         "successes": sum(o["success"] for o in outcomes),
         "success_rate": sum(o["success"] for o in outcomes) / len(outcomes),

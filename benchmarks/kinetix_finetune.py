@@ -98,7 +98,7 @@ def main() -> None:
     p.add_argument("--seeds", type=int, nargs="+", default=None)
     p.add_argument("--env-action-noise", type=float, default=None,
                    help="Gaussian action noise in the env, training and evaluation (RTC's benchmark: 0.1)")
-    p.add_argument("--utd", type=int, default=None, help="override the preset's UTD (e.g. a tiny CPU try of a GPU preset)")
+    p.add_argument("--utd", type=float, default=None, help="override the preset's UTD (e.g. a tiny CPU try of a GPU preset)")
     p.add_argument("--num-critics", type=int, default=None, help="override the preset's critic ensemble size")
     p.add_argument("--buffer-capacity", type=int, default=None,
                    help="override the replay capacity (the paper preset's 1M rows of 1382-dim states need ~11 GB per run)")
@@ -112,6 +112,8 @@ def main() -> None:
     p.add_argument("--runs", default="runs/bench_kinetix", help="where the run directories go (resumed when present)")
     p.add_argument("--out", default=None,
                    help="results folder (default results/kinetix/finetune, with _noise<N> appended for env noise)")
+    p.add_argument("--env-throughput", default=None,
+                   help="a JSON of the env's own rate (benchmarks/aloha_throughput.py): its steps_per_s join each task's record")
     p.add_argument("--plot-only", action="store_true",
                    help="redraw the per-task plots of an existing summary.json and recompute its derived fields")
     args = p.parse_args()
@@ -181,6 +183,10 @@ def main() -> None:
                                                "updates_per_s") if k in r}
                            for m, r in s["methods"].items()}},
         }
+        if args.env_throughput:
+            rate = json.loads(Path(args.env_throughput).read_text())
+            summary["tasks"][task]["env_throughput"] = {"file": args.env_throughput, "command": rate.get("command"),
+                                                        "steps_per_s": rate["steps_per_s"]}
         if kept:
             summary["tasks"][task]["commands"] = sorted({*previous["tasks"][task].get("commands", [previous["tasks"][task].get("command")]), summary["command"]} - {None})
         _derive(summary["tasks"][task])

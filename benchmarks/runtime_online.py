@@ -162,7 +162,7 @@ def main() -> None:
     p.add_argument("--d-rl", type=int, default=None)
     p.add_argument("--warmup-transitions", type=int, default=None)
     p.add_argument("--offline-steps", type=int, default=None)
-    p.add_argument("--utd", type=int, default=None)
+    p.add_argument("--utd", type=float, default=None)
     p.add_argument("--num-critics", type=int, default=None)
     p.add_argument("--rl-obs", choices=["all", "varying"], default="all",
                    help="varying: pi_rl sees only the features that vary over the demonstrations (CPU pruning)")

@@ -204,6 +204,31 @@ def test_plan_keeps_both_wrist_rolls_near_rest(env, plan):
     assert plan[1][80:].max() < 1e-4  # exact from the approach on (the pull's bias refined away)
 
 
+def test_varied_plans_differ_within_their_bounds_and_still_succeed(env, plan):
+    """`aloha_script.vary`: scale 0 is the plan itself, the same generator seed the same variation,
+    every change within its bound; the waypoints keep their order, the pace moves them in time,
+    and a varied plan still transfers the cube."""
+    base = aloha_script.ScriptConfig()
+    assert aloha_script.vary(base, np.random.default_rng(0), 0.0) == base
+    draws = [aloha_script.vary(base, np.random.default_rng([s, 1])) for s in range(20)]
+    assert draws[3] == aloha_script.vary(base, np.random.default_rng([3, 1]))
+    meet = np.array([d.meet_xyz for d in draws]) - base.meet_xyz
+    assert 0.01 < np.abs(meet).max() <= 0.03
+    assert all(abs(d.approach_height - base.approach_height) <= 0.02 for d in draws)
+    paces = np.array([d.time_scale for d in draws])
+    assert np.all(np.abs(paces - 1) <= 0.08) and paces.std() > 0.02
+    zero = (np.zeros(3), np.array([1.0, 0, 0, 0]))
+    slow = aloha_script.transfer_plan(np.zeros(3), zero, zero, aloha_script.ScriptConfig(time_scale=1.05, face_cube=False))
+    assert [w.t for w in slow[1]] == [0, 94, 136, 178, 210, 231, 326, 378, 400]
+    seed, ik = 4, aloha_script.JointIK(env.model)
+    ep = aloha_script.scripted_episode(env, seed, ik, config=draws[seed])
+    assert ep.success
+    fixed, _ = aloha_script.plan_to_joint_targets(ik, aloha.sample_box_pose(seed))
+    assert np.abs(ep.action[:200] - fixed[:200]).max() > 0.02
+    with pytest.raises(ValueError, match="time_scale"):
+        aloha_script.ScriptConfig(time_scale=1.2)
+
+
 def test_plan_waypoints_are_validated():
     with pytest.raises(ValueError, match="start at 0"):
         aloha_script.interpolate([aloha_script.Waypoint(5, np.zeros(3), np.array([1.0, 0, 0, 0]), 0.0)], 10)

@@ -31,15 +31,15 @@ class AlohaBCConfig:
     """Euler steps of the sampler (the paper: 10)."""
     epochs: int = 60
     """BC epochs over every frame's chunk."""
-    hidden: int = 1024
-    """Width of the backbone and expert MLPs. The expert must be wider than the chunk (H x 14 = 700
-    values): flow matching asks it to cancel the noise it is given in every direction of the chunk,
-    and a 256-wide expert can cancel at most 256 of the 700 (measured: a quarter to a half of the
-    noise then passes through to the sampled chunk)."""
+    hidden: int = 256
+    """Width of the backbone and expert MLPs."""
     depth: int = 3
     """Hidden layers of each MLP."""
-    prediction: str = "velocity"
-    """What the expert outputs (`FlowPolicyConfig.prediction`)."""
+    prediction: str = "action"
+    """What the expert outputs (`FlowPolicyConfig.prediction`): the clean chunk. A velocity must
+    carry the noise in all H x 14 = 700 directions of the chunk, which a 256-wide expert cannot
+    pass through (measured: a quarter to a half of the noise then reaches the sampled chunk, and
+    a 1024-wide expert, 24 MB, still leaves a quarter); a clean chunk has no such need."""
     context_dim: int = 128
     """Backbone output the expert conditions on."""
     cnn_filters: int = 16

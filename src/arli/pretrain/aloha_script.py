@@ -74,6 +74,8 @@ class ScriptConfig:
     """Height of the right target frame relative to the cube centre when closing (m)."""
     horizon: int = 400
     """Length of the plan in steps (the env's episode length)."""
+    time_scale: float = 1.0
+    """Every waypoint's time but the last is multiplied by this (ACT's 1.0; > 1 slower)."""
     face_cube: bool = True
     """Turn the right target frame about the world z axis to face the cube from the right arm's
     base while it picks (ACT keeps it facing straight ahead). Facing ahead asks the arm for a gripper
@@ -83,8 +85,21 @@ class ScriptConfig:
     arm's base position (`transfer_plan(right_base_xy=...)`, `JointIK.base_xy`)."""
 
     def __post_init__(self):
-        if self.horizon <= 360:
-            raise ValueError(f"ScriptConfig.horizon must be > 360 (the plan's last waypoint), got {self.horizon}")
+        if self.time_scale <= 0 or self.horizon <= round(360 * self.time_scale):
+            raise ValueError(f"ScriptConfig: the plan's last waypoint, at 360 x time_scale = {360 * self.time_scale:.0f}, "
+                             f"must come before horizon = {self.horizon}; lower time_scale or raise horizon")
+
+
+def vary(config: ScriptConfig, rng: np.random.Generator, scale: float = 1.0) -> ScriptConfig:
+    """One demonstrator's take on the plan, as human demonstrations differ: the meeting point moved
+    by up to 3 cm along each axis, the approach height by up to 2 cm, and the pace by up to 8%,
+    each uniform and times `scale` (0: the plan unchanged). A base policy cloned from such episodes
+    has a spread of chunks for each observation, which its noise selects among (what DSRL steers);
+    from a single fixed plan it would learn one chunk per observation, whatever the noise."""
+    u = lambda n=None: rng.uniform(-1.0, 1.0, n) * scale
+    return dataclasses.replace(config, meet_xyz=tuple(np.asarray(config.meet_xyz) + 0.03 * u(3)),
+                               approach_height=config.approach_height + 0.02 * u(),
+                               time_scale=config.time_scale * (1.0 + 0.08 * u()))
 
 
 def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -118,7 +133,7 @@ def transfer_plan(box_xyz: np.ndarray, start_left: tuple[np.ndarray, np.ndarray]
     meet_left_q = _axis_angle([1, 0, 0], 90.0)
     level_q = np.array([1.0, 0, 0, 0])
     end = config.horizon
-    W = Waypoint
+    W = lambda t, *rest: Waypoint(t if t == end else int(round(t * config.time_scale)), *rest)
     left = [
         W(0, start_left[0], start_left[1], 0.0),  # rest
         W(100, meet + [-0.1, 0, -0.02], meet_left_q, 1.0),  # open, beside the meeting point
