@@ -11,14 +11,14 @@
 #     WORKERS=2 bash benchmarks/gpu_aloha.sh          # the CPU preset with the shipped base policy
 #
 # MuJoCo steps on the CPU cores (one process per method, WORKERS at once); the SAC updates and the
-# policies run on the GPU. Runs resume (RUNS/...); results go to OUT (base/ and finetune/).
+# policies run on the GPU. Runs resume (RUNS/...); results go to OUT: base/ (the base table), the
+# finetuning summary.json and its plot (ENV_RATE: a benchmarks/aloha_throughput.py JSON to include).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-python}
-OUT=${OUT:-results/aloha}
+OUT=${OUT:-results/aloha_gpu}
 RUNS=${RUNS:-runs/bench_aloha}
-EPISODES=${EPISODES:-60}
-BC_EPOCHS=${BC_EPOCHS:-30}
+EPISODES=${EPISODES:-100}
 ENV_STEPS=${ENV_STEPS:-50000}
 EVAL_EPISODES=${EVAL_EPISODES:-50}
 WORKERS=${WORKERS:-6}
@@ -34,13 +34,15 @@ export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-$HOME/.cache/arli-
 "$PY" -c "import jax; print('devices:', jax.devices())"
 mkdir -p "$OUT" "$RUNS"
 [[ -f "$DEMOS/meta/info.json" ]] || "$PY" benchmarks/aloha_demos.py --episodes "$EPISODES" --root "$DEMOS" --stats "$OUT/demos_stats_gpu.json"
-[[ -f "$POLICY" ]] || arli train-base --env aloha/transfer_cube --demos "$DEMOS" --out "$POLICY" --epochs "$BC_EPOCHS"
+[[ -f "$POLICY" ]] || arli train-base --env aloha/transfer_cube --demos "$DEMOS" --out "$POLICY" ${BC_EPOCHS:+--epochs "$BC_EPOCHS"}
 "$PY" benchmarks/kinetix_base.py --levels aloha/transfer_cube --preset "$PRESET" --base-policy "$POLICY" \
   --delays 0 10 20 --episodes "$EVAL_EPISODES" --out "$OUT/base"
-"$PY" -c "import sys; from arli.pretrain import aloha; print(open(aloha.write_card(sys.argv[1], sys.argv[2])).read())" \
-  "$POLICY" "$OUT/base/summary.json"
+STATS=$OUT/demos_stats_gpu.json; [[ -f "$STATS" ]] || STATS=
+"$PY" -c "import sys; from arli.pretrain import aloha; print(open(aloha.write_card(*sys.argv[1:])).read())" \
+  "$POLICY" "$OUT/base/summary.json" $STATS
 "$PY" benchmarks/kinetix_finetune.py --preset "$PRESET" --tasks aloha/transfer_cube --base-policy "$POLICY" \
   --methods $METHODS --env-steps "$ENV_STEPS" --eval-every $((ENV_STEPS / 5)) \
-  --seeds $SEEDS --workers "$WORKERS" --runs "$RUNS" --out "$OUT/finetune" "${extra[@]}" \
+  --seeds $SEEDS --workers "$WORKERS" --runs "$RUNS" --out "$OUT" "${extra[@]}" \
+  ${ENV_RATE:+--env-throughput "$ENV_RATE"} \
   ${WARMUP:+--warmup-transitions "$WARMUP"} ${EVAL_EPISODES:+--eval-episodes "$EVAL_EPISODES"}
 echo "results in $OUT"

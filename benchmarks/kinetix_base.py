@@ -41,15 +41,20 @@ def main() -> None:
     p.add_argument("--delays", nargs="+", type=int, default=[0, 1, 2, 3, 4])
     p.add_argument("--out", default="results/kinetix/base")
     p.add_argument("--base-policy", default=None, help="a base policy file instead of the level's shipped one")
+    p.add_argument("--rtc-beta", type=float, default=None, help="RTC's largest guidance weight instead of the preset's")
     args = p.parse_args()
     base_cfg = dataclasses.replace(presets.get_preset(args.preset), method="dsrl")
+    if args.rtc_beta is not None:
+        base_cfg = dataclasses.replace(base_cfg, rtc=dataclasses.replace(base_cfg.rtc, beta=args.rtc_beta))
     out = {"benchmark": "kinetix_base", "command": "python " + " ".join(sys.argv), "machine": machine(),
            "episodes": args.episodes, "preset": args.preset, "e": base_cfg.timing.e, "H": base_cfg.timing.H,
            "env_action_noise": base_cfg.env_action_noise, "first_chunk": base_cfg.timing.first_chunk,
+           "rtc": dataclasses.asdict(base_cfg.rtc),
            "noise": train.start_noise_description(base_cfg), "levels": {}, "missing": []}
     outdir = Path(args.out)
     previous = json.loads((outdir / "summary.json").read_text()) if (outdir / "summary.json").exists() else {}
-    if (previous.get("episodes"), previous.get("preset")) == (args.episodes, args.preset):  # keep other levels
+    if (previous.get("episodes"), previous.get("preset"), previous.get("rtc", out["rtc"])) == (
+            args.episodes, args.preset, out["rtc"]):  # keep other levels
         out["levels"] = {k: v for k, v in previous.get("levels", {}).items() if k not in args.levels}
         out["missing"] = [m for m in previous.get("missing", []) if m["level"] not in args.levels]
     for level in args.levels:

@@ -379,3 +379,7 @@ def test_model_card_gives_each_noise_table():
                         {"episodes": 50, "preset": "cpu_aloha", "e": 25, "H": 50, "first_chunk": "hold",
                          "by_noise": {"repeated": table, "full": table}})
     assert card.count("| 20 | 0.200 | 0.500 | 0.000 |") == 2 and "60 scripted episodes" in card and "loss 0.5" in card
+    assert "varied" not in card and "velocity" in card
+    stats = {"vary": 1.0, "successes": 60, "attempts": 61, "command": "python benchmarks/aloha_demos.py --episodes 60"}
+    card = A.model_card({"demo_episodes": 60, "bc": {"prediction": "action"}}, {"by_noise": {"repeated": table}}, stats)
+    assert "varied by `aloha_script.vary` at scale 1" in card and "60 of 61 seeds" in card and "clean chunk" in card

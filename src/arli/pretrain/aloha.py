@@ -111,20 +111,28 @@ def train_base(demos: str | Path, config: AlohaBCConfig = AlohaBCConfig(), progr
     return policy, meta
 
 
-def model_card(meta: dict, base: dict) -> str:
-    """A markdown model card: demonstrations, BC, and the success tables of a base-table record
-    (`benchmarks/kinetix_base.py`'s entry for aloha/transfer_cube: one table per noise)."""
+def model_card(meta: dict, base: dict, demos_stats: dict | None = None) -> str:
+    """A markdown model card: demonstrations (with `benchmarks/aloha_demos.py`'s stats if given),
+    BC, and the success tables of a base-table record (`benchmarks/kinetix_base.py`'s entry for
+    aloha/transfer_cube: one table per noise)."""
     from arli.pretrain.kinetix import success_rows
+
+    demos = ""
+    if demos_stats:
+        vary = demos_stats.get("vary", 0)
+        demos = (f"; each plan varied by `aloha_script.vary` at scale {vary:g}" if vary else "") + \
+            f"; {demos_stats['successes']} of {demos_stats['attempts']} seeds succeeded: `{demos_stats['command']}`"
 
     bc = meta.get("bc", {})
     tables = "\n\n".join(f"Noise {name}:\n\n| d | async | async + RTC | sync |\n|---|---|---|---|\n{success_rows(t)}"
                          for name, t in base["by_noise"].items())
     return f"""# Base policy for aloha/transfer_cube
 
-- Demonstrations: {meta.get('demo_episodes')} scripted episodes (ACT's waypoint script as joint targets),
+- Demonstrations: {meta.get('demo_episodes')} scripted episodes (ACT's waypoint script as joint targets{demos}),
   {meta.get('demo_samples')} chunks of H = {bc.get('H')} joint targets, the positions past an episode's end masked.
 - Policy: image flow policy; `encode` = CNN ({bc.get('cnn_layers')} x {bc.get('cnn_filters')} filters, 64x64 `top` image)
-  ({bc.get('cnn_strided', 1)} leading stride-2 layers) with the joint state, {bc.get('depth')} x {bc.get('hidden')} MLP; `denoise` = flow expert, {bc.get('num_steps')} Euler steps.
+  ({bc.get('cnn_strided', 1)} leading stride-2 layers) with the joint state, {bc.get('depth')} x {bc.get('hidden')} MLP; `denoise` = flow expert
+  ({bc.get('depth')} x {bc.get('hidden')} MLP predicting the {'clean chunk' if bc.get('prediction') == 'action' else 'velocity'}), {bc.get('num_steps')} Euler steps.
 - BC: {bc.get('epochs')} epochs, batch {bc.get('batch_size')}, lr {bc.get('lr')}{' (cosine-decayed to 1%)' if bc.get('lr_decay') else ''};
   final loss {float(np.round(meta.get('bc_loss', [np.nan])[-1], 4))}; {meta.get('wall_s', 0) / 60:.0f} min on one CPU core.
 - Success over {base.get('episodes')} episodes per cell under the conditions finetuning starts from
@@ -134,15 +142,17 @@ def model_card(meta: dict, base: dict) -> str:
 """
 
 
-def write_card(policy_path: str | Path, base_summary: str | Path) -> Path:
-    """`<policy>.md` beside a policy file, from its metadata and its entry in a base-table summary."""
+def write_card(policy_path: str | Path, base_summary: str | Path, demos_stats: str | Path | None = None) -> Path:
+    """`<policy>.md` beside a policy file, from its metadata, its entry in a base-table summary and
+    (optional) the stats JSON of its demonstrations."""
     import json
 
     from arli.checkpoint import atomic_write_bytes
 
     _, meta = flow.load_policy(policy_path)
     summary = json.loads(Path(base_summary).read_text())
-    card = model_card(meta, {**summary, **summary["levels"]["aloha/transfer_cube"]})
+    stats = json.loads(Path(demos_stats).read_text()) if demos_stats else None
+    card = model_card(meta, {**summary, **summary["levels"]["aloha/transfer_cube"]}, stats)
     out = Path(policy_path).with_suffix(".md")
     atomic_write_bytes(out, card.encode())
     return out
