@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from arli import checkpoint
 from arli.policies import flow
 
 
@@ -107,7 +108,8 @@ def train_base(demos: str | Path, config: AlohaBCConfig = AlohaBCConfig(), progr
                                    lr_decay=config.lr_decay, progress=progress)
     meta = {"env": "aloha/transfer_cube", "demos": str(demos), "demo_episodes": int(np.unique(data["episode"]).size),
             "demo_samples": int(data["obs"].shape[0]), "bc_loss": [float(x) for x in losses],
-            "bc": dataclasses.asdict(config), "wall_s": time.time() - t0}
+            "bc": dataclasses.asdict(config), "wall_s": time.time() - t0,
+            "command": checkpoint.command_line()}
     return policy, meta
 
 
@@ -139,6 +141,8 @@ def model_card(meta: dict, base: dict, demos_stats: dict | None = None) -> str:
   (preset `{base.get('preset')}`, e = {base.get('e')}, H = {base.get('H')}, first chunk `{base.get('first_chunk')}`):
 
 {tables}
+
+Made by {f"`{meta['command']}`" if meta.get('command') else f"`arli train-base --env aloha/transfer_cube --demos {meta.get('demos')}` (the recipe's defaults)"}; the tables by `{base.get('command')}`.
 """
 
 
