@@ -120,10 +120,12 @@ PRESETS: dict[str, FinetuneConfig] = {
     # UTD 2, batch 128, 400 warm-up transitions, 50 evaluation episodes. Residual RL acts every env
     # step, 25 transitions per chunk: UTD 0.08 gives it the same 2 gradient steps per cycle as the
     # noise-space methods (UTD 1 would cost 12x their compute), and an actor lr of 1e-4 (as
-    # cpu_toy) moves its residual within that budget. Reported beside paper_aloha, never for it.
+    # cpu_toy) moves its residual within that budget. RTC's largest guidance weight is 1, not the
+    # paper's 10: the shipped clean-chunk base at d = 20 succeeds 0.28 with beta 1, 0.12 with 3,
+    # 0.08 with 10 and 0.18 naive (results/aloha/base*). Reported beside paper_aloha, never for it.
     "cpu_aloha": FinetuneConfig(
         env="aloha/transfer_cube", timing=Timing(H=50, e=25, d=20, d_rl=10), noise=dsrl.PAPER_ALOHA_NOISE,
-        rtc=RTCConfig("exp", 10.0),
+        rtc=RTCConfig("exp", 1.0),
         sac=dataclasses.replace(dsrl.PAPER_ALOHA_SAC, num_critics=2, utd=2, batch_size=128, encoder_filters=16,
                                 encoder_strided=2),
         residual_sac=dataclasses.replace(residual.PAPER_ALOHA_RESIDUAL_SAC, num_critics=2, utd=0.08, batch_size=128,

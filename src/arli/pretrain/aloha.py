@@ -126,6 +126,7 @@ def model_card(meta: dict, base: dict, demos_stats: dict | None = None) -> str:
             f"; {demos_stats['successes']} of {demos_stats['attempts']} seeds succeeded: `{demos_stats['command']}`"
 
     bc = meta.get("bc", {})
+    rtc = f"; RTC's {base['rtc']['schedule']} prefix weights, largest guidance weight {base['rtc']['beta']:g}" if base.get("rtc") else ""
     tables = "\n\n".join(f"Noise {name}:\n\n| d | async | async + RTC | sync |\n|---|---|---|---|\n{success_rows(t)}"
                          for name, t in base["by_noise"].items())
     return f"""# Base policy for aloha/transfer_cube
@@ -138,7 +139,7 @@ def model_card(meta: dict, base: dict, demos_stats: dict | None = None) -> str:
 - BC: {bc.get('epochs')} epochs, batch {bc.get('batch_size')}, lr {bc.get('lr')}{' (cosine-decayed to 1%)' if bc.get('lr_decay') else ''};
   final loss {float(np.round(meta.get('bc_loss', [np.nan])[-1], 4))}; {meta.get('wall_s', 0) / 60:.0f} min on one CPU core.
 - Success over {base.get('episodes')} episodes per cell under the conditions finetuning starts from
-  (preset `{base.get('preset')}`, e = {base.get('e')}, H = {base.get('H')}, first chunk `{base.get('first_chunk')}`):
+  (preset `{base.get('preset')}`, e = {base.get('e')}, H = {base.get('H')}, first chunk `{base.get('first_chunk')}`{rtc}):
 
 {tables}
 
