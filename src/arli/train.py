@@ -364,6 +364,11 @@ def _open_runs(runs: list[_Run], template: TrainState, resume: bool, digest: str
     return jax.tree_util.tree_map(lambda *x: jnp.concatenate(x).copy(), *parts), done.pop()
 
 
+HOST_PROGRESS_CYCLES = 20
+"""Decision cycles a host-engine training block runs between two progress updates (its JAX
+counterpart is one compiled scan per evaluation interval)."""
+
+
 def updates_per_cycle(utd: float, transitions: int) -> int:
     """SAC gradient steps after each cycle of `transitions` new transitions: `utd` per transition,
     rounded to the nearest int and at least 1."""
@@ -419,7 +424,12 @@ def finetune_batch(cfgs, run_dirs, resume: bool = False, progress: bool = True) 
         try:
             while done_iters < total_iters:
                 n = min(block, total_iters - done_iters)
-                ts, metrics = train_j(policy, ts, rtc_scale, n)
+                # a host engine's block is a Python loop: run it in pieces, one progress line each
+                piece = max(1, min(n, HOST_PROGRESS_CYCLES)) if is_host(env) else n
+                for start in range(0, n, piece):
+                    ts, metrics = train_j(policy, ts, rtc_scale, min(piece, n - start))
+                    if start + piece < n:
+                        bar.update(advance=min(piece, n - start))
                 done_iters += n
                 succ = np.asarray(eval_j(policy, ts.agent, eval_key(done_iters), rtc_scale, "mean"))
                 if cfg.eval_sampled:
