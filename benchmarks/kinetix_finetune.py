@@ -13,6 +13,9 @@ and one plot per task; runs go to runs/bench_kinetix/<preset>/<task>/<method>/ a
 interrupted. Tasks of an earlier summary.json in --out with the same preset and seeds are kept, so
 tasks can be run one call at a time, and so can methods: a task's methods of an earlier call at the
 same env_steps are kept beside this call's; every task records its own env_steps and commands.
+Calls that run at once (one method per core) write to folders of their own; `--merge DIR ...
+--out OUT` then joins their summaries into OUT without training (same preset, seeds, env noise
+and timing; a task's methods at the same env_steps).
 """
 
 from __future__ import annotations
@@ -88,6 +91,44 @@ def _derive(rec: dict) -> None:
         rec["claim_sampled"] = _claim(rec["methods"], "final_success_sampled_mean")
 
 
+HEADER = ("benchmark", "preset", "seeds", "d", "d_rl", "env_action_noise")
+"""Fields that summaries must share to be merged."""
+
+
+def merge(summaries: list[dict]) -> dict:
+    """One summary from several of the same experiment (HEADER equal), each task's methods joined
+    (a method in two summaries: the later one's), its commands listed and its fields re-derived.
+    Refuses, naming the field, summaries of different experiments or a task at different budgets."""
+    out = {k: v for k, v in summaries[0].items() if k != "tasks"} | {"tasks": {}}
+    for s in summaries:
+        for k in HEADER:
+            if s.get(k) != out.get(k):
+                raise SystemExit(f"cannot merge: {k} is {s.get(k)!r} in one summary and {out.get(k)!r} in another")
+        for task, rec in s["tasks"].items():
+            kept = out["tasks"].get(task)
+            if kept is None:
+                out["tasks"][task] = {**rec, "methods": dict(rec["methods"])}
+                continue
+            if kept["env_steps"] != rec["env_steps"]:
+                raise SystemExit(f"cannot merge {task}: env_steps {kept['env_steps']} and {rec['env_steps']}")
+            kept["methods"].update(rec["methods"])
+            kept["commands"] = sorted({*kept.get("commands", [kept.get("command")]),
+                                       *rec.get("commands", [rec.get("command")])} - {None})
+            for k in ("env_throughput",):
+                if k in rec:
+                    kept[k] = rec[k]
+    for rec in out["tasks"].values():
+        _derive(rec)
+    out["wall_s"] = sum(s.get("wall_s", 0.0) for s in summaries)
+    return out
+
+
+def _plot_tasks(summary: dict, out: Path) -> None:
+    for task, rec in summary["tasks"].items():
+        view = {"methods": rec["methods"], "d": summary["d"], "d_rl": summary["d_rl"], "seeds": summary["seeds"]}
+        compare.plot(view, out / f"{task.replace('/', '_')}.png", f"{task} ({summary['preset']})")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", default="cpu_kinetix")
@@ -114,19 +155,26 @@ def main() -> None:
                    help="results folder (default results/kinetix/finetune, with _noise<N> appended for env noise)")
     p.add_argument("--env-throughput", default=None,
                    help="a JSON of the env's own rate (benchmarks/aloha_throughput.py): its steps_per_s join each task's record")
+    p.add_argument("--merge", nargs="+", default=None, metavar="DIR",
+                   help="join the summary.json of these results folders into --out, without training")
     p.add_argument("--plot-only", action="store_true",
                    help="redraw the per-task plots of an existing summary.json and recompute its derived fields")
     args = p.parse_args()
     if args.out is None:
         # a run with env noise never merges with a noise-free summary, so it must not overwrite one
         args.out = "results/kinetix/finetune" + (f"_noise{args.env_action_noise:g}" if args.env_action_noise else "")
-    if args.plot_only:
-        summary = json.loads((Path(args.out) / "summary.json").read_text())
-        for task, rec in summary["tasks"].items():
-            _derive(rec)
-            view = {"methods": rec["methods"], "d": summary["d"], "d_rl": summary["d_rl"], "seeds": summary["seeds"]}
-            compare.plot(view, Path(args.out) / f"{task.replace('/', '_')}.png", f"{task} ({summary['preset']})")
+    if args.merge or args.plot_only:
+        sources = args.merge or [args.out]
+        missing = [d for d in sources if not (Path(d) / "summary.json").exists()]
+        if missing:
+            raise SystemExit(f"no summary.json in {', '.join(missing)}")
+        summary = merge([json.loads((Path(d) / "summary.json").read_text()) for d in sources])
+        if args.merge:
+            summary["merged_from"] = list(args.merge)
+            summary["merge_command"] = "python " + " ".join(sys.argv)
+        _plot_tasks(summary, Path(args.out))
         checkpoint.write_json(Path(args.out) / "summary.json", summary)
+        print(f"wrote {args.out}/summary.json from {', '.join(sources)}")
         return
     cfg = presets.get_preset(args.preset)
     if args.env_steps:
@@ -190,8 +238,7 @@ def main() -> None:
         if kept:
             summary["tasks"][task]["commands"] = sorted({*previous["tasks"][task].get("commands", [previous["tasks"][task].get("command")]), summary["command"]} - {None})
         _derive(summary["tasks"][task])
-        view = {"methods": summary["tasks"][task]["methods"], "d": summary["d"], "d_rl": summary["d_rl"], "seeds": summary["seeds"]}
-        compare.plot(view, out / f"{task.replace('/', '_')}.png", f"{task} ({args.preset})")
+        _plot_tasks({**summary, "tasks": {task: summary["tasks"][task]}}, out)
         summary["wall_s"] = time.time() - t0
         checkpoint.write_json(out / "summary.json", summary)
         print(compare.table(s), flush=True)
