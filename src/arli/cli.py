@@ -237,22 +237,25 @@ class DemoTask:
 
 DEMO_TASKS = {
     # The paper's central comparison, without RTC: naive asynchronous DSRL on the stale s_{t-d}
-    # against ARLI's full state, from the shipped swimmer policy, whose naive asynchronous execution
-    # keeps some success at d = 4. cpu_kinetix runs the env with RTC's action noise 0.1, so success
-    # is a rate per seed; on a CPU the two methods train in two processes, one core each. The
-    # evaluations use pi_rl's mean noise only (the preset's sampled-noise evaluation would double them).
-    "kinetix": DemoTask("cpu_kinetix", ("dsrl", "arli"), 6_000, 1_500, ("--no-eval-sampled",)),
+    # against ARLI's full state (the stale state, the committed actions, the fresher s_{t-d_rl}).
+    # On a CPU the two methods train in two processes, one core each.
+    # toy: the catching task built so that events during inference matter; its shipped base keeps
+    # signal at d = 4 and the two methods separate within 20k env steps (results/toy/).
     "toy": DemoTask("cpu_toy", ("dsrl", "arli"), 20_000, 4_000),
+    # kinetix: the shipped mjc_swimmer policy, preset cpu_kinetix (the env's action noise 0.1, so
+    # success is a rate per seed); evaluations use pi_rl's mean noise only (the preset's
+    # sampled-noise evaluation would double them). At 6k env steps the two have not yet separated.
+    "kinetix": DemoTask("cpu_kinetix", ("dsrl", "arli"), 6_000, 1_500, ("--no-eval-sampled",)),
 }
 
 
 @dataclasses.dataclass(frozen=True)
 class Demo:
-    """The embedded default: ARLI vs naive async DSRL (no RTC) on kinetix/l/mjc_swimmer at d = 4 (or the toy task)."""
+    """The embedded default: ARLI vs naive async DSRL (no RTC) at d = 4 on the toy task (or on kinetix/l/mjc_swimmer)."""
 
-    task: Literal["kinetix", "toy"] = "kinetix"
-    """`kinetix`: the shipped mjc_swimmer base policy, preset cpu_kinetix (the env's action noise
-    0.1); `toy`: preset cpu_toy."""
+    task: Literal["toy", "kinetix"] = "toy"
+    """`toy`: the shipped toy base policy, preset cpu_toy; `kinetix`: the shipped mjc_swimmer base
+    policy, preset cpu_kinetix (the env's action noise 0.1)."""
     out_dir: str | None = None
     """Where runs, summary.json and summary.png go (default runs/demo/<task>)."""
     env_steps: int | None = None
