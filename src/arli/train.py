@@ -402,7 +402,8 @@ def finetune_batch(cfgs, run_dirs, resume: bool = False, progress: bool = True) 
         warm_cycles = math.ceil(cfg.warmup_transitions / (cfg.num_envs * spec.transitions_per_cycle))
         ts = warm_j(policy, ts, rtc_scale, warm_cycles)
         base = np.asarray(eval_j(policy, ts.agent, eval_key(0), rtc_scale, start_mode(spec)))
-        normal = np.asarray(eval_j(policy, ts.agent, eval_key(0), rtc_scale, "base"))
+        # plain N(0, I) beside it, unless that is what the run starts from (residual RL)
+        normal = base if start_mode(spec) == "base" else np.asarray(eval_j(policy, ts.agent, eval_key(0), rtc_scale, "base"))
         for r in runs:
             b = base[r.rows].tolist()
             first = {"eval/success": b, "eval/base_success": b, "eval/base_success_normal": normal[r.rows].tolist(),
