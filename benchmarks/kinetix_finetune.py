@@ -91,6 +91,11 @@ def _derive(rec: dict) -> None:
         rec["claim_sampled"] = _claim(rec["methods"], "final_success_sampled_mean")
 
 
+def _commands(*recs: dict) -> list[str]:
+    """The commands that made these task records (each its `commands`, or its one `command`)."""
+    return sorted({c for r in recs for c in r.get("commands", [r.get("command")])} - {None})
+
+
 HEADER = ("benchmark", "preset", "seeds", "d", "d_rl", "env_action_noise")
 """Fields that summaries must share to be merged."""
 
@@ -112,11 +117,9 @@ def merge(summaries: list[dict]) -> dict:
             if kept["env_steps"] != rec["env_steps"]:
                 raise SystemExit(f"cannot merge {task}: env_steps {kept['env_steps']} and {rec['env_steps']}")
             kept["methods"].update(rec["methods"])
-            kept["commands"] = sorted({*kept.get("commands", [kept.get("command")]),
-                                       *rec.get("commands", [rec.get("command")])} - {None})
-            for k in ("env_throughput",):
-                if k in rec:
-                    kept[k] = rec[k]
+            kept["commands"] = _commands(kept, rec)
+            if "env_throughput" in rec:
+                kept["env_throughput"] = rec["env_throughput"]
     for rec in out["tasks"].values():
         _derive(rec)
     out["wall_s"] = sum(s.get("wall_s", 0.0) for s in summaries)
@@ -236,7 +239,7 @@ def main() -> None:
             summary["tasks"][task]["env_throughput"] = {"file": args.env_throughput, "command": rate.get("command"),
                                                         "steps_per_s": rate["steps_per_s"]}
         if kept:
-            summary["tasks"][task]["commands"] = sorted({*previous["tasks"][task].get("commands", [previous["tasks"][task].get("command")]), summary["command"]} - {None})
+            summary["tasks"][task]["commands"] = _commands(previous["tasks"][task], summary["tasks"][task])
         _derive(summary["tasks"][task])
         _plot_tasks({**summary, "tasks": {task: summary["tasks"][task]}}, out)
         summary["wall_s"] = time.time() - t0
