@@ -161,7 +161,7 @@ def test_step_clock_matches_simulator_on_kinetix_with_the_shipped_policy():
     policy, meta = train.load_base_policy(cfg, base)
     spec = train.rollout_spec(cfg, meta)
     assert spec.rtc is not None and spec.rl_state == "full"
-    for first in ("hold", "zero_latency"):
-        s = dataclasses.replace(spec, timing=dataclasses.replace(spec.timing, first_chunk=first))
-        compare(env, s, policy, 4, tol=1e-4)  # RTC on
-        compare(env, dataclasses.replace(s, rtc=None), policy, 4, sim_spec=s, rtc_scale=0.0, tol=1e-4)  # RTC off
+    # each first-chunk rule once, one with RTC and one without (every pairing runs on TraceEnv above)
+    compare(env, spec, policy, 4, tol=1e-4)
+    zero = dataclasses.replace(spec, timing=dataclasses.replace(spec.timing, first_chunk="zero_latency"))
+    compare(env, dataclasses.replace(zero, rtc=None), policy, 4, sim_spec=zero, rtc_scale=0.0, tol=1e-4)
