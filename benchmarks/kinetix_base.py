@@ -9,9 +9,12 @@ the finetuning warm-up does (N(0, 1) clipped into pi_rl's support +-0.999 b_w; `
 once per noise parametrisation in `--noise` (repeated: one action-sized vector along the chunk,
 the paper's; full: the whole chunk). `--normal` adds plain N(0, I) noise (repeated) for reference.
 `success` is the repeated warm-up table (what the finetuning matrix starts from); `by_noise` holds
-every table measured. Writes results/kinetix/base/summary.json and summary.png; levels of an
-earlier summary.json with the same episode count and preset are kept, so levels can be measured
-one call at a time; each level records its command and the SHA-256 of the policy file it measured.
+every table measured. Writes results/kinetix/base/summary.json and summary.png after every delay
+measured. Cells of an earlier summary.json with the same episode count, preset and RTC setting are
+kept (other levels; for the same policy file, the delays already measured), so a long table can be
+measured a few delays or one level per call, and an interrupted call resumes where it stopped: each
+delay's episodes draw their keys from the seed and d alone, so a table measured in pieces equals one
+measured at once. Each level records the commands that measured it and the SHA-256 of its policy file.
 """
 
 from __future__ import annotations
@@ -54,8 +57,8 @@ def main() -> None:
     outdir = Path(args.out)
     previous = json.loads((outdir / "summary.json").read_text()) if (outdir / "summary.json").exists() else {}
     if (previous.get("episodes"), previous.get("preset"), previous.get("rtc", out["rtc"])) == (
-            args.episodes, args.preset, out["rtc"]):  # keep other levels
-        out["levels"] = {k: v for k, v in previous.get("levels", {}).items() if k not in args.levels}
+            args.episodes, args.preset, out["rtc"]):  # same conditions: its cells stay valid
+        out["levels"] = previous.get("levels", {})
         out["missing"] = [m for m in previous.get("missing", []) if m["level"] not in args.levels]
     for level in args.levels:
         env = registry.task_env(level)
@@ -64,20 +67,31 @@ def main() -> None:
         except FileNotFoundError as err:
             out["missing"].append({"level": level, "reason": str(err)})
             continue
-        t0 = time.time()
-        by_noise = {}
+        sha = hashlib.sha256(path.read_bytes()).hexdigest()
+        record = out["levels"].get(level, {})
+        if record.get("policy_sha256") != sha:  # another policy: measure this level afresh
+            record = {}
+        commands = record.get("commands", [record["command"]] if "command" in record else [])
+        record = {"policy": path.name, "policy_sha256": sha, "commands": list(dict.fromkeys([*commands, out["command"]])),
+                  "by_noise": record.get("by_noise", {}), "wall_s": record.get("wall_s", 0.0)}
+        out["levels"][level] = record
         runs = [(kind, "warmup") for kind in args.noise] + ([("repeated", "base")] if args.normal else [])
         for kind, mode in runs:
             cfg = dataclasses.replace(base_cfg, env=env, base_policy=args.base_policy,
                                       noise=dataclasses.replace(base_cfg.noise, kind=kind))
             name = train.start_noise_description(cfg) if mode == "warmup" else f"{kind} N(0, I), unclipped"
-            by_noise[name] = base_success_by_delay(cfg, args.delays, args.episodes, act_mode=mode)
-            print(level, name, json.dumps(by_noise[name]), flush=True)
-        first = next(iter(by_noise.values()))
-        out["levels"][level] = {"policy": path.name, "policy_sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
-                                "command": out["command"], "success": first, "by_noise": by_noise,
-                                "wall_s": time.time() - t0}
-        checkpoint.write_json(outdir / "summary.json", out)  # each finished level is kept
+            table = record["by_noise"].setdefault(name, {})
+            for d in args.delays:
+                if str(d) in table:
+                    continue
+                t0 = time.time()
+                table.update(base_success_by_delay(cfg, [d], args.episodes, act_mode=mode))
+                record["by_noise"][name] = dict(sorted(table.items(), key=lambda kv: int(kv[0])))
+                record["wall_s"] += time.time() - t0
+                record["success"] = next(iter(record["by_noise"].values()))
+                checkpoint.write_json(outdir / "summary.json", out)  # each finished delay is kept
+                print(level, name, f"d={d}", json.dumps(table[str(d)]), flush=True)
+        record["success"] = next(iter(record["by_noise"].values()))
     out["missing"] = [m for m in out["missing"] if m["level"] not in out["levels"]]
     checkpoint.write_json(outdir / "summary.json", out)
     plot(out, outdir / "summary.png")
