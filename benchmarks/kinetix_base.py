@@ -7,7 +7,8 @@ Each cell is the base policy's success over `--episodes` fresh episodes with the
 action noise (cpu_kinetix: 0.1, RTC's benchmark) and first-chunk rule, drawing its noise `w` as
 the finetuning warm-up does (N(0, 1) clipped into pi_rl's support +-0.999 b_w; `train.start_mode`),
 once per noise parametrisation in `--noise` (repeated: one action-sized vector along the chunk,
-the paper's; full: the whole chunk). `--normal` adds plain N(0, I) noise (repeated) for reference.
+the paper's; full: the whole chunk). `--normal` adds the base's own noise (repeated; N(0, I) unless the preset's `noise.base_sigma`
+says otherwise) for reference.
 `success` is the repeated warm-up table (what the finetuning matrix starts from); `by_noise` holds
 every table measured. Writes results/kinetix/base/summary.json and summary.png after every delay
 measured. Cells of an earlier summary.json with the same episode count, preset and RTC setting are
@@ -28,6 +29,7 @@ import time
 from pathlib import Path
 
 from arli import checkpoint, presets, train
+from arli.agents import dsrl
 from arli.envs import registry
 from arli.envs.registry import base_policy_path
 from arli.experiments import plots
@@ -79,7 +81,7 @@ def main() -> None:
         for kind, mode in runs:
             cfg = dataclasses.replace(base_cfg, env=env, base_policy=args.base_policy,
                                       noise=dataclasses.replace(base_cfg.noise, kind=kind))
-            name = train.start_noise_description(cfg) if mode == "warmup" else f"{kind} N(0, I), unclipped"
+            name = train.start_noise_description(cfg) if mode == "warmup" else f"{kind} {dsrl.base_noise_name(cfg.noise)}, unclipped"
             table = record["by_noise"].setdefault(name, {})
             for d in args.delays:
                 if str(d) in table:

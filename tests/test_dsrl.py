@@ -21,6 +21,8 @@ def test_noise_config_validation():
         dsrl.NoiseConfig(warmup_sigma=0.0)
     with pytest.raises(ValueError, match="warmup_clip"):
         dsrl.NoiseConfig(warmup_clip=-1.0)
+    with pytest.raises(ValueError, match="base_sigma"):
+        dsrl.NoiseConfig(base_sigma=0.0)
     assert hash(REPEATED) == hash(dsrl.NoiseConfig())
 
 
@@ -36,6 +38,19 @@ def test_w_dim_and_chunk_noise_shapes():
     np.testing.assert_array_equal(chunk, np.arange(H * A).reshape(H, A))
     with pytest.raises(AssertionError):
         dsrl.to_chunk_noise(w, FULL, H, A)
+
+
+def test_base_noise_is_the_flow_prior_unless_the_base_runs_colder():
+    """The base acting on its own (residual RL's base actions, `base` mode) draws N(0, base_sigma^2 I):
+    the same draws as N(0, I), scaled, so base_sigma 1 keeps every earlier run's keys and numbers."""
+    keys = jax.random.split(jax.random.key(2), 4000)
+    plain = jax.vmap(lambda k: dsrl.sample_base_noise(k, REPEATED, H, A))(keys)
+    cold = dsrl.NoiseConfig(kind="repeated", warmup_sigma=0.3, base_sigma=0.3)
+    w = jax.vmap(lambda k: dsrl.sample_base_noise(k, cold, H, A))(keys)
+    assert abs(float(plain.std()) - 1.0) < 0.02 and abs(float(w.std()) - 0.3) < 0.01
+    np.testing.assert_allclose(w, 0.3 * plain, rtol=1e-6)
+    assert dsrl.base_noise_name(REPEATED) == "N(0, I)" and dsrl.base_noise_name(cold) == "N(0, 0.3^2 I)"
+    assert dsrl.PAPER_ALOHA_NOISE.base_sigma == 0.3 and dsrl.PAPER_KINETIX_NOISE.base_sigma == 1.0
 
 
 @pytest.mark.parametrize("noise", [REPEATED, FULL])

@@ -213,14 +213,14 @@ def block_programs(env: Env, spec: sim.RolloutSpec, policy: flow.FlowPolicy, num
 def start_mode(spec: sim.RolloutSpec) -> sim.ActMode:
     """How the base policy acts in the data a run starts from, which is how its base success is
     measured: DSRL/ARLI warm up with `dsrl.sample_warmup_noise` (N(0, sigma^2), clipped into
-    pi_rl's support); residual RL starts from the base policy's N(0, I) noise with a zero edit."""
+    pi_rl's support); residual RL starts from the base policy's own noise (`dsrl.sample_base_noise`) with a zero edit."""
     return "base" if spec.residual else "warmup"
 
 
 def start_noise_description(cfg: presets.FinetuneConfig) -> str:
     """The noise distribution of `start_mode`, in words (recorded beside the base success)."""
     if get_method(cfg.method).residual:
-        return f"{cfg.noise.kind} N(0, I), zero residual"
+        return f"{cfg.noise.kind} {dsrl.base_noise_name(cfg.noise)}, zero residual"
     n, b_w = cfg.noise, sac_config(cfg).b_w
     clip = f", clipped to +-{n.warmup_clip}" if n.warmup_clip is not None else ""
     return f"{n.kind} N(0, {n.warmup_sigma:g}^2){clip}, clipped to +-{dsrl.SUPPORT_MARGIN} b_w = +-{dsrl.SUPPORT_MARGIN * b_w:g}"

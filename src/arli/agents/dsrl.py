@@ -33,12 +33,18 @@ class NoiseConfig:
     """Std of the warm-up noise w ~ N(0, sigma^2 I) used before pi_rl acts."""
     warmup_clip: float | None = None
     """If set, clip each warm-up noise coordinate to +-warmup_clip (paper real-world: 0.5)."""
+    base_sigma: float = 1.0
+    """Std of the noise the base policy draws when it acts on its own (`base` mode: residual RL's
+    base actions, plain evaluations): N(0, base_sigma^2 I). 1 is the flow's prior; a base that
+    runs best at a lower temperature (the Aloha policy, whose warm-up draws N(0, 0.3^2)) sets it."""
 
     def __post_init__(self) -> None:
         if self.kind not in ("repeated", "full"):
             raise ValueError(f"NoiseConfig: kind must be 'repeated' or 'full', got {self.kind!r}")
         if not self.warmup_sigma > 0:
             raise ValueError(f"NoiseConfig: warmup_sigma must be > 0, got {self.warmup_sigma}")
+        if not self.base_sigma > 0:
+            raise ValueError(f"NoiseConfig: base_sigma must be > 0, got {self.base_sigma}")
         if self.warmup_clip is not None and not self.warmup_clip > 0:
             raise ValueError(
                 f"NoiseConfig: warmup_clip must be > 0 or None (no clip), got {self.warmup_clip}"
@@ -77,8 +83,13 @@ def sample_warmup_noise(
 
 
 def sample_base_noise(key: jax.Array, noise: NoiseConfig, H: int, action_dim: int) -> jax.Array:
-    """Base-policy noise w ~ N(0, I) `[w_dim]` in the chosen parametrisation (DESIGN §5, eval)."""
-    return jax.random.normal(key, (w_dim(noise, H, action_dim),))
+    """Base-policy noise w ~ N(0, base_sigma^2 I) `[w_dim]` in the chosen parametrisation (DESIGN §5, eval)."""
+    return noise.base_sigma * jax.random.normal(key, (w_dim(noise, H, action_dim),))
+
+
+def base_noise_name(noise: NoiseConfig) -> str:
+    """`sample_base_noise`'s distribution in words: N(0, I), or N(0, s^2 I) with a base_sigma s."""
+    return "N(0, I)" if noise.base_sigma == 1.0 else f"N(0, {noise.base_sigma:g}^2 I)"
 
 
 # Paper presets: appendix Table "Hyperparameters used for DSRL" (tab:dsrl_hyperparameters) for
@@ -100,5 +111,8 @@ PAPER_REAL_SAC = dataclasses.replace(PAPER_KINETIX_SAC, hidden=128, utd=20, b_w=
 # Warm-up transition counts (500 / 1000 / 1200) and offline steps (0 / 0 / 24k) belong to the
 # training loop's config.
 PAPER_KINETIX_NOISE = NoiseConfig(kind="repeated", warmup_sigma=1.0, warmup_clip=None)
-PAPER_ALOHA_NOISE = NoiseConfig(kind="repeated", warmup_sigma=0.3, warmup_clip=None)
+# The paper's Aloha base is pi0, sampled from N(0, I); arli's own image flow policy succeeds about
+# 0.01 with N(0, I) and about 0.2 with N(0, 0.3^2) at d = 20 (results/aloha/base*), so where the
+# base acts on its own (residual RL's base actions) it draws the warm-up's N(0, 0.3^2).
+PAPER_ALOHA_NOISE = NoiseConfig(kind="repeated", warmup_sigma=0.3, warmup_clip=None, base_sigma=0.3)
 PAPER_REAL_NOISE = NoiseConfig(kind="repeated", warmup_sigma=1.0, warmup_clip=0.5)
