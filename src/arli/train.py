@@ -402,7 +402,7 @@ def finetune_batch(cfgs, run_dirs, resume: bool = False, progress: bool = True) 
         warm_cycles = math.ceil(cfg.warmup_transitions / (cfg.num_envs * spec.transitions_per_cycle))
         ts = warm_j(policy, ts, rtc_scale, warm_cycles)
         base = np.asarray(eval_j(policy, ts.agent, eval_key(0), rtc_scale, start_mode(spec)))
-        # plain N(0, I) beside it, unless that is what the run starts from (residual RL)
+        # the base on its own noise (`dsrl.sample_base_noise`) beside it, unless the run starts from that (residual RL)
         normal = base if start_mode(spec) == "base" else np.asarray(eval_j(policy, ts.agent, eval_key(0), rtc_scale, "base"))
         for r in runs:
             b = base[r.rows].tolist()
