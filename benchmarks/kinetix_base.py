@@ -7,8 +7,8 @@ Each cell is the base policy's success over `--episodes` fresh episodes with the
 action noise (cpu_kinetix: 0.1, RTC's benchmark) and first-chunk rule, drawing its noise `w` as
 the finetuning warm-up does (N(0, 1) clipped into pi_rl's support +-0.999 b_w; `train.start_mode`),
 once per noise parametrisation in `--noise` (repeated: one action-sized vector along the chunk,
-the paper's; full: the whole chunk). `--normal` adds the base's own noise (repeated; N(0, I) unless the preset's `noise.base_sigma`
-says otherwise) for reference.
+the paper's; full: the whole chunk). `--normal` adds the base's own noise (repeated; N(0, I)
+unless the preset's `noise.base_sigma` says otherwise) for reference.
 `success` is the repeated warm-up table (what the finetuning matrix starts from); `by_noise` holds
 every table measured. Writes results/kinetix/base/summary.json and summary.png after every delay
 measured. Cells of an earlier summary.json with the same episode count, preset and RTC setting are
@@ -88,16 +88,22 @@ def main() -> None:
                     continue
                 t0 = time.time()
                 table.update(base_success_by_delay(cfg, [d], args.episodes, act_mode=mode))
-                record["by_noise"][name] = dict(sorted(table.items(), key=lambda kv: int(kv[0])))
+                record["by_noise"][name] = table = dict(sorted(table.items(), key=lambda kv: int(kv[0])))
                 record["wall_s"] += time.time() - t0
-                record["success"] = next(iter(record["by_noise"].values()))
-                checkpoint.write_json(outdir / "summary.json", out)  # each finished delay is kept
+                write(out, outdir)  # each finished delay is kept
                 print(level, name, f"d={d}", json.dumps(table[str(d)]), flush=True)
-        record["success"] = next(iter(record["by_noise"].values()))
     out["missing"] = [m for m in out["missing"] if m["level"] not in out["levels"]]
-    checkpoint.write_json(outdir / "summary.json", out)
+    write(out, outdir)
     plot(out, outdir / "summary.png")
     print(f"wrote {outdir}/summary.json")
+
+
+def write(out: dict, outdir: Path) -> None:
+    """summary.json, each level's `success` derived as its first table (the repeated warm-up one)."""
+    for record in out["levels"].values():
+        if record.get("by_noise"):
+            record["success"] = next(iter(record["by_noise"].values()))
+    checkpoint.write_json(outdir / "summary.json", out)
 
 
 def plot(out: dict, path: Path) -> None:
