@@ -3,6 +3,7 @@
     python benchmarks/ablations.py [--studies state delay rl_delay] [--preset cpu_kinetix]
         [--tasks l/mjc_swimmer l/mjc_walker l/car_launch] [--env-steps N] [--eval-every N]
         [--seeds 0 1 2] [--workers 2] [--ray-address auto] [--runs runs/ablations] [--out results/ablations]
+        [--reuse results/kinetix/finetune_100k ...]
 
 Studies (H = 8, e = 4 as the preset; every cell is one `arli compare` of its methods):
 - `state`: which intermediate information pi_rl needs. `dsrl`, `arli_actions`, `arli_state` and
@@ -18,6 +19,14 @@ swimmer's d = 4, d_rl = 1 runs of `arli`) train once. `summary.json` holds one e
 variant, rtc, d, d_rl) with final success mean and stderr over seeds, base success, env steps,
 preset and command (entries of earlier calls with other cells are kept), and `<study>.png` the
 plots in the paper's style: final success per variant, against d, against d_rl.
+
+A cell already in `summary.json` at the same preset, seeds, env noise and env steps is not trained
+again (the runs folder may be gone). `--reuse DIR ...` takes cells from finetuning summaries
+(`benchmarks/kinetix_finetune.py`'s `summary.json`) run under the same conditions: the matrix's
+`dsrl`, `dsrl_rtc`, `arli` and `arli_rtc` at d = 4, d_rl = 1 are the state study's cells with the
+same seeds, so they need not train twice. A reused entry names its `source` and keeps its command.
+`missing` lists the cells of the requested studies not yet measured; `--no-train` only writes the
+summary and plots from what is measured or reused.
 """
 
 from __future__ import annotations
@@ -58,6 +67,56 @@ def entry_key(e: dict) -> tuple:
     return e["task"], e["variant"], e["rtc"], e["d"], e["d_rl"]
 
 
+def same_budget(e: dict, preset: str, cfg) -> bool:
+    """Entry `e` was measured at this call's preset, seeds, env noise and env steps."""
+    return (e.get("preset") == preset and list(e.get("seeds", [])) == list(cfg.seeds)
+            and e.get("env_action_noise") == cfg.env_action_noise and e.get("env_steps") == cfg.env_steps)
+
+
+def entry(task: str, method: str, d: int, d_rl: int, r: dict, preset: str, cfg, **extra) -> dict:
+    """One summary entry from a method's result (`compare.run_methods` or a finetuning summary's
+    method record, which carry the same per-seed keys)."""
+    meth = get_method(method)
+    f = np.asarray(r["final_success_per_seed"] if "final_success_per_seed" in r else r["final_success"], float)
+    base = r["base_success_per_seed"] if "base_success_per_seed" in r else r["base_success"]
+    e = {"task": task, "variant": VARIANT[meth.rl_state], "rtc": meth.rtc, "d": d, "d_rl": d_rl, "method": method,
+         "final_success_mean": float(f.mean()), "final_success_stderr": compare.stderr(f),
+         "final_success_per_seed": f.tolist(), "base_success": float(np.mean(base)),
+         "env_steps": int(r.get("env_steps", cfg.env_steps)), "seeds": list(cfg.seeds), "preset": preset,
+         "env_action_noise": cfg.env_action_noise}
+    sph = r.get("successes_per_hour_per_seed", r.get("successes_per_hour"))
+    if sph is not None:
+        e["successes_per_hour_mean"] = float(np.mean(sph))
+        e["successes_per_hour_per_seed"] = [float(x) for x in sph]
+    return e | extra
+
+
+def reused(paths: list[str], preset: str, cfg) -> dict[tuple, dict]:
+    """Cells of finetuning summaries measured under this call's conditions, by entry key."""
+    out = {}
+    for d in paths:
+        path = Path(d) / "summary.json" if Path(d).is_dir() else Path(d)
+        if not path.exists():
+            raise SystemExit(f"--reuse {d}: no summary.json there; pass a folder written by benchmarks/kinetix_finetune.py")
+        s = json.loads(path.read_text())
+        if s.get("benchmark") != "kinetix" or "tasks" not in s:
+            raise SystemExit(f"--reuse {d}: {path} is not a finetuning summary (benchmark 'kinetix' with 'tasks')")
+        if (s.get("preset") != preset or list(s.get("seeds", [])) != list(cfg.seeds)
+                or s.get("env_action_noise") != cfg.env_action_noise):
+            continue
+        for task, t in s["tasks"].items():
+            if t.get("env_steps") != cfg.env_steps:
+                continue
+            for m, r in t["methods"].items():
+                if get_method(m).residual or get_method(m).mode != "async":
+                    continue
+                e = entry(task, m, s["d"], s["d_rl"], r | {"env_steps": t["env_steps"]}, preset, cfg,
+                          command=(t.get("commands") or [t.get("command")])[0], machine=s.get("machine"),
+                          source=str(path))
+                out[entry_key(e)] = e
+    return out
+
+
 def plot(study: str, entries: list[dict], path: Path, preset: str) -> None:
     """The paper's ablation plots: final success per variant (state), against d (delay), against
     d_rl (rl_delay); stderr over seeds as error bars."""
@@ -93,7 +152,8 @@ def plot(study: str, entries: list[dict], path: Path, preset: str) -> None:
                                 yerr=[e["final_success_stderr"] for e in es], marker="o", capsize=3,
                                 label=f"{variant}{' + RTC' if rtc else ''}")
         ax.set(xlabel=axis, ylabel="final success", ylim=(0, 1.05), title=f"{SWIMMER}: sensitivity to {axis}")
-        ax.legend(fontsize=8)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
     fig.suptitle(f"{study} ablation ({preset})", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -115,6 +175,9 @@ def main() -> None:
     p.add_argument("--ray-address", default=None)
     p.add_argument("--runs", default="runs/ablations")
     p.add_argument("--out", default="results/ablations")
+    p.add_argument("--reuse", nargs="+", default=[], metavar="DIR",
+                   help="finetuning summaries whose cells under the same conditions are taken, not trained")
+    p.add_argument("--no-train", action="store_true", help="only write the summary and plots of what is measured")
     a = p.parse_args()
     cfg = dataclasses.replace(presets.get_preset(a.preset), env_steps=a.env_steps, seeds=tuple(a.seeds))
     if a.eval_every:
@@ -128,25 +191,32 @@ def main() -> None:
     path = out / "summary.json"
     summary = json.loads(path.read_text()) if path.exists() else {"benchmark": "ablations", "entries": []}
     entries = {entry_key(e): e for e in summary["entries"]}
+    entries |= reused(a.reuse, a.preset, cfg)
     command, t0 = "python " + " ".join(sys.argv), time.time()
+
+    def done_in(entries: dict, task: str, d: int, d_rl: int, m: str) -> bool:
+        meth = get_method(m)
+        e = entries.get((task, VARIANT[meth.rl_state], meth.rtc, d, d_rl))
+        return e is not None and same_budget(e, a.preset, cfg)
+
     noise = f"_noise{cfg.env_action_noise:g}" if cfg.env_action_noise else ""
     for study in a.studies:
         for task, d, d_rl, methods in cells(study, a.tasks):
-            timing = dataclasses.replace(cfg.timing, d=d, d_rl=d_rl)
-            ccfg = dataclasses.replace(cfg, env=f"kinetix/{task}", timing=timing)
-            runs = Path(a.runs) / (a.preset + noise) / task.replace("/", "_") / f"d{d}_drl{d_rl}"
-            print(f"== {study}: {task}, d={d}, d_rl={d_rl}: {' '.join(methods)}", flush=True)
-            results = compare.run_methods(ccfg, methods, runs, workers=a.workers, ray_address=a.ray_address)
-            for m, r in results.items():
-                meth = get_method(m)
-                f = np.asarray(r["final_success"], float)
-                e = {"task": task, "variant": VARIANT[meth.rl_state], "rtc": meth.rtc, "d": d, "d_rl": d_rl, "method": m,
-                     "final_success_mean": float(f.mean()), "final_success_stderr": compare.stderr(f),
-                     "final_success_per_seed": f.tolist(), "base_success": float(np.mean(r["base_success"])),
-                     "env_steps": r["env_steps"], "seeds": list(cfg.seeds), "preset": a.preset,
-                     "env_action_noise": cfg.env_action_noise, "run_dir": str(runs / m), "command": command,
-                     "machine": compare.machine()}
-                entries[entry_key(e)] = e
+            todo = [m for m in methods if not done_in(entries, task, d, d_rl, m)]
+            print(f"== {study}: {task}, d={d}, d_rl={d_rl}: {' '.join(methods)}"
+                  + (f" ({len(methods) - len(todo)} measured already)" if len(todo) < len(methods) else ""), flush=True)
+            if todo and not a.no_train:
+                timing = dataclasses.replace(cfg.timing, d=d, d_rl=d_rl)
+                ccfg = dataclasses.replace(cfg, env=f"kinetix/{task}", timing=timing)
+                runs = Path(a.runs) / (a.preset + noise) / task.replace("/", "_") / f"d{d}_drl{d_rl}"
+                results = compare.run_methods(ccfg, todo, runs, workers=a.workers, ray_address=a.ray_address)
+                for m, r in results.items():
+                    e = entry(task, m, d, d_rl, r, a.preset, cfg, run_dir=str(runs / m), command=command,
+                              machine=compare.machine())
+                    entries[entry_key(e)] = e
+            summary["missing"] = list(dict.fromkeys(
+                f"{task} d={d} d_rl={d_rl} {m}" for st in a.studies for task, d, d_rl, ms in cells(st, a.tasks)
+                for m in ms if not done_in(entries, task, d, d_rl, m)))
             summary["entries"] = sorted(entries.values(), key=lambda e: (e["task"], e["d"], e["d_rl"], e["variant"], e["rtc"]))
             out.mkdir(parents=True, exist_ok=True)
             checkpoint.write_json(path, summary)
