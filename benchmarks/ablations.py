@@ -130,13 +130,15 @@ def plot(study: str, entries: list[dict], path: Path, preset: str) -> None:
         tasks = sorted({e["task"] for e in rows})
         fig, axes = plt.subplots(1, max(len(tasks), 1), figsize=(4.5 * max(len(tasks), 1), 3.6), squeeze=False)
         for ax, task in zip(axes[0], tasks):
+            here = [e for e in rows if e["task"] == task]
+            names = [v for v in VARIANT.values() if any(e["variant"] == v for e in here)]
             for k, rtc in enumerate((False, True)):
-                es = {e["variant"]: e for e in rows if e["task"] == task and e["rtc"] == rtc}
-                names = [v for v in VARIANT.values() if v in es]
-                x = np.arange(len(names)) + (k - 0.5) * 0.38
-                ax.bar(x, [es[n]["final_success_mean"] for n in names], 0.38,
-                       yerr=[es[n]["final_success_stderr"] for n in names], label="with RTC" if rtc else "without RTC")
-                ax.set_xticks(np.arange(len(names)), names, rotation=20, fontsize=8)
+                es = [e for n in names for e in here if e["variant"] == n and e["rtc"] == rtc]
+                if es:
+                    ax.bar([names.index(e["variant"]) + (k - 0.5) * 0.38 for e in es], [e["final_success_mean"] for e in es],
+                           0.38, yerr=[e["final_success_stderr"] for e in es], color=f"C{k}",
+                           label="with RTC" if rtc else "without RTC")
+            ax.set_xticks(np.arange(len(names)), names, rotation=20, fontsize=8)
             ax.set(title=task, ylabel="final success", ylim=(0, 1.05))
             ax.legend(fontsize=8)
     else:
