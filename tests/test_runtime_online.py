@@ -314,9 +314,11 @@ def test_online_with_a_ray_learner(tmp_path, monkeypatch):
     """The learner as a Ray actor on a local Ray: the actor sends it every episode and takes its
     publications without blocking."""
     monkeypatch.setenv("RAY_worker_niceness", "0")  # Ray's default 15 starves it beside a busy test
-    # 8 s of robot time: the learner's warm-up and offline steps must end within the session even
-    # when the machine's cores are shared with other work
-    cfg = dataclasses.replace(online.get_preset("debug_toy"), ray_address="local", duration_s=8.0, verbose=False)
+    # the learner at the actor's priority (by default it runs at nice 10, and beside busy processes
+    # on every core it would barely run within the session)
+    preset = online.get_preset("debug_toy")
+    cfg = dataclasses.replace(preset, ray_address="local", duration_s=4.0, verbose=False,
+                              learner=dataclasses.replace(preset.learner, nice=0))
     s = online.run_online(cfg, tmp_path)
     eps = _episodes(tmp_path)
     assert len(eps) >= 3 and s["learner"]["transitions"] == sum(e.num_transitions for e in eps)
