@@ -1,5 +1,6 @@
 """The ablation benchmark takes a finetuning matrix's cells only where they were measured under its
-own conditions, and never trains a cell its summary already holds at the same budget."""
+own conditions (preset, seeds, env noise, env steps), the same test that decides whether a cell of
+its own summary counts as measured."""
 
 from __future__ import annotations
 
