@@ -73,17 +73,17 @@ def same_budget(e: dict, preset: str, cfg) -> bool:
             and e.get("env_action_noise") == cfg.env_action_noise and e.get("env_steps") == cfg.env_steps)
 
 
-def entry(task: str, method: str, d: int, d_rl: int, r: dict, preset: str, cfg, **extra) -> dict:
+def entry(task: str, method: str, d: int, d_rl: int, r: dict, *, preset: str, seeds, env_action_noise: float,
+          env_steps: int, **extra) -> dict:
     """One summary entry from a method's result (`compare.run_methods` or a finetuning summary's
-    method record, which carry the same per-seed keys)."""
+    method record, which carry the same per-seed keys) and the conditions it was measured under."""
     meth = get_method(method)
     f = np.asarray(r["final_success_per_seed"] if "final_success_per_seed" in r else r["final_success"], float)
     base = r["base_success_per_seed"] if "base_success_per_seed" in r else r["base_success"]
     e = {"task": task, "variant": VARIANT[meth.rl_state], "rtc": meth.rtc, "d": d, "d_rl": d_rl, "method": method,
          "final_success_mean": float(f.mean()), "final_success_stderr": compare.stderr(f),
          "final_success_per_seed": f.tolist(), "base_success": float(np.mean(base)),
-         "env_steps": int(r.get("env_steps", cfg.env_steps)), "seeds": list(cfg.seeds), "preset": preset,
-         "env_action_noise": cfg.env_action_noise}
+         "env_steps": int(env_steps), "seeds": list(seeds), "preset": preset, "env_action_noise": env_action_noise}
     sph = r.get("successes_per_hour_per_seed", r.get("successes_per_hour"))
     if sph is not None:
         e["successes_per_hour_mean"] = float(np.mean(sph))
@@ -92,7 +92,7 @@ def entry(task: str, method: str, d: int, d_rl: int, r: dict, preset: str, cfg, 
 
 
 def reused(paths: list[str], preset: str, cfg) -> dict[tuple, dict]:
-    """Cells of finetuning summaries measured under this call's conditions, by entry key."""
+    """Cells of finetuning summaries measured under this call's conditions (`same_budget`), by entry key."""
     out = {}
     for d in paths:
         path = Path(d) / "summary.json" if Path(d).is_dir() else Path(d)
@@ -101,19 +101,16 @@ def reused(paths: list[str], preset: str, cfg) -> dict[tuple, dict]:
         s = json.loads(path.read_text())
         if s.get("benchmark") != "kinetix" or "tasks" not in s:
             raise SystemExit(f"--reuse {d}: {path} is not a finetuning summary (benchmark 'kinetix' with 'tasks')")
-        if (s.get("preset") != preset or list(s.get("seeds", [])) != list(cfg.seeds)
-                or s.get("env_action_noise") != cfg.env_action_noise):
-            continue
         for task, t in s["tasks"].items():
-            if t.get("env_steps") != cfg.env_steps:
-                continue
             for m, r in t["methods"].items():
                 if get_method(m).residual or get_method(m).mode != "async":
                     continue
-                e = entry(task, m, s["d"], s["d_rl"], r | {"env_steps": t["env_steps"]}, preset, cfg,
+                e = entry(task, m, s["d"], s["d_rl"], r, preset=s.get("preset"), seeds=s.get("seeds", []),
+                          env_action_noise=s.get("env_action_noise"), env_steps=t["env_steps"],
                           command=(t.get("commands") or [t.get("command")])[0], machine=s.get("machine"),
                           source=str(path))
-                out[entry_key(e)] = e
+                if same_budget(e, preset, cfg):
+                    out[entry_key(e)] = e
     return out
 
 
@@ -213,8 +210,8 @@ def main() -> None:
                 runs = Path(a.runs) / (a.preset + noise) / task.replace("/", "_") / f"d{d}_drl{d_rl}"
                 results = compare.run_methods(ccfg, todo, runs, workers=a.workers, ray_address=a.ray_address)
                 for m, r in results.items():
-                    e = entry(task, m, d, d_rl, r, a.preset, cfg, run_dir=str(runs / m), command=command,
-                              machine=compare.machine())
+                    e = entry(task, m, d, d_rl, r, preset=a.preset, seeds=cfg.seeds, env_action_noise=cfg.env_action_noise,
+                              env_steps=r["env_steps"], run_dir=str(runs / m), command=command, machine=compare.machine())
                     entries[entry_key(e)] = e
             summary["missing"] = list(dict.fromkeys(
                 f"{task} d={d} d_rl={d_rl} {m}" for st in a.studies for task, d, d_rl, ms in cells(st, a.tasks)
