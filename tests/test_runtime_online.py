@@ -124,11 +124,19 @@ def test_env_labeler_takes_success_from_the_env_and_max_steps_times_out():
 
 
 def test_callback_labeler_ends_episodes_with_its_verdict():
-    robot = _started(CallbackLabeler(lambda o: True if o.obs[0] >= 5 else None))
+    seen = []  # every observation the labeler was shown, in order
+
+    def verdict(o):
+        seen.append(float(o.obs[0]))
+        return True if o.obs[0] >= 5 else None
+
+    robot = _started(CallbackLabeler(verdict))
     try:
         o = _run_until(robot, lambda o: o.done)
-        # the robot thread may take one more step before the label lands on a loaded machine
-        assert o.success and o.obs[0] in (5, 6) and robot.label_source == "callback"
+        # the label ends the episode on the first observation it was given for, whichever step the
+        # robot thread had reached when the control loop read it (later on a loaded machine)
+        assert o.success and robot.label_source == "callback"
+        assert o.obs[0] == seen[-1] >= 5 and all(v < 5 for v in seen[:-1])
         time.sleep(0.05)
         assert robot.observe() == o, "the label stays until the next reset"
         assert not robot.reset().done and not robot.observe().done
