@@ -1,6 +1,6 @@
 """Shared test fixtures: tiny deterministic environments and policies; one JAX compilation cache
-per test session, shared by the xdist workers, so that a program compiled by one test is reused by
-the others (every test still traces and runs its programs)."""
+per test session, shared by the xdist workers and the processes tests start, so that a program
+compiled by one test is reused by the others (every test still traces and runs its programs)."""
 
 from __future__ import annotations
 
@@ -23,6 +23,10 @@ def pytest_configure(config):
     if _CACHE_ENV not in os.environ:  # the controller (or a plain run) makes it; xdist workers inherit it
         os.environ[_CACHE_ENV] = tempfile.mkdtemp(prefix="arli-test-jax-cache-")
         config._arli_cache_owner = True
+    # through the environment as well, so that the processes tests start (sweep workers, Ray
+    # workers, CLI subprocesses) read and fill the same cache
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = os.environ[_CACHE_ENV]
+    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.2"
     jax.config.update("jax_compilation_cache_dir", os.environ[_CACHE_ENV])
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
 

@@ -33,25 +33,52 @@ def test_same_seed_same_result_bitwise():
     assert not all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lc) if x.shape == y.shape)
 
 
-def test_training_block_compiles_once():
-    traces = {"n": 0}
-
+def _counting_toy(traces: dict):
     @dataclasses.dataclass(frozen=True)
     class CountingToy(ToyEnv):
         def step(self, s, a, k):
             traces["n"] += 1  # runs only while tracing
             return super().step(s, a, k)
 
-    env = CountingToy()
+    return CountingToy()
+
+
+def test_training_block_compiles_once():
+    traces = {"n": 0}
+    env = _counting_toy(traces)
     spec = train.rollout_spec(CFG)
     policy, _ = train.load_base_policy(CFG, env)
     _, train_j, _ = train._block_fns(env, spec, 2, 4)
     ts = jax.vmap(lambda s: train.init_state(CFG, env, spec, s))(np.arange(2))
     ts, _ = train_j(policy, ts, np.ones(2, np.float32), 3)
     after_first = traces["n"]
-    for _ in range(3):
-        ts, _ = train_j(policy, ts, np.ones(2, np.float32), 3)
+    for n in (3, 3, 2, 1):  # a block of another length (the last, shorter one) runs the same program
+        ts, metrics = train_j(policy, ts, np.ones(2, np.float32), n)
     assert after_first > 0 and traces["n"] == after_first
+    assert all(np.shape(v) == (2,) for v in metrics.values())  # the last iteration's metrics, per run
+
+
+def test_one_evaluation_program_serves_every_act_mode():
+    """The act mode is a traced index: evaluating the base, the warm-up noise, pi_rl's mean and its
+    samples traces once and gives what the program specialised to each mode gives."""
+    from arli.rollout import simulate as sim
+
+    traces = {"n": 0}
+    env = _counting_toy(traces)
+    spec = train.rollout_spec(CFG)
+    policy, _ = train.load_base_policy(CFG, env)
+    _, _, eval_j = train._block_fns(env, spec, 2, 4)
+    ts = jax.vmap(lambda s: train.init_state(CFG, env, spec, s))(np.arange(2))
+    keys, scale = train._eval_keys(np.arange(2), 3), np.ones(2, np.float32)
+    got = {"base": np.asarray(eval_j(policy, ts.agent, keys, scale, "base"))}
+    after_first = traces["n"]
+    got |= {m: np.asarray(eval_j(policy, ts.agent, keys, scale, m)) for m in sim.ACT_MODES if m != "base"}
+    assert after_first > 0 and traces["n"] == after_first
+    for m in ("base", "mean"):
+        alone = jax.jit(jax.vmap(lambda a, k, mode=m: sim.evaluate(env, spec, policy, a, mode, k, 4)))(ts.agent, keys)
+        np.testing.assert_array_equal(got[m], np.asarray(alone))
+    with pytest.raises(ConfigError, match="act_mode must be one of"):
+        eval_j(policy, ts.agent, keys, scale, "greedy")
 
 
 def test_resume_with_other_config_is_refused(tmp_path):

@@ -181,21 +181,29 @@ def train_iteration(env, spec, policy, num_updates: int, ts: TrainState, rtc_sca
 
 def _block_fns(env: Env, spec: sim.RolloutSpec, num_updates: int, eval_episodes: int):
     """Jitted programs vmapped over runs (seeds, and methods of equal shapes), each run with its
-    RTC scale: warm-up block, training block, evaluation."""
+    RTC scale: warm-up block, training block (-> state, the metrics of its last iteration),
+    evaluation."""
 
     def warm(policy, ts, rtc_scale, n):
-        return jax.lax.scan(lambda t, _: (collect(env, spec, policy, "warmup", t, rtc_scale)[0], None), ts, None, n)[0]
+        return jax.lax.fori_loop(0, n, lambda _, t: collect(env, spec, policy, "warmup", t, rtc_scale)[0], ts)
 
     def train(policy, ts, rtc_scale, n):
-        return jax.lax.scan(lambda t, _: train_iteration(env, spec, policy, num_updates, t, rtc_scale), ts, None, n)
+        step = lambda carry: train_iteration(env, spec, policy, num_updates, carry[0], rtc_scale)
+        shapes = jax.eval_shape(step, (ts, None))[1]
+        metrics = jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+        return jax.lax.fori_loop(0, n, lambda _, carry: step(carry), (ts, metrics))
 
     def evaluate(policy, agent, key, rtc_scale, mode):
         return sim.evaluate(env, spec, policy, agent, mode, key, eval_episodes, rtc_scale)
 
-    # the train state is donated: XLA updates the replay buffers in place instead of copying them
-    warm_j = jax.jit(jax.vmap(warm, in_axes=(None, 0, 0, None)), static_argnums=3, donate_argnums=1)
-    train_j = jax.jit(jax.vmap(train, in_axes=(None, 0, 0, None)), static_argnums=3, donate_argnums=1)
-    eval_j = jax.jit(jax.vmap(evaluate, in_axes=(None, 0, 0, 0, None)), static_argnums=4)
+    # the number of cycles `n` is an argument, not a constant: a block of any length (the last,
+    # shorter one included) runs the same compiled program; the train state is donated, so that
+    # XLA updates the replay buffers in place instead of copying them
+    warm_j = jax.jit(jax.vmap(warm, in_axes=(None, 0, 0, None)), donate_argnums=1)
+    train_j = jax.jit(jax.vmap(train, in_axes=(None, 0, 0, None)), donate_argnums=1)
+    # the act mode is an index as well: one evaluation program for the base, pi_rl's mean and its samples
+    eval_modes = jax.jit(jax.vmap(evaluate, in_axes=(None, 0, 0, 0, None)))
+    eval_j = lambda policy, agent, key, rtc_scale, mode: eval_modes(policy, agent, key, rtc_scale, sim.mode_index(mode))
     return warm_j, train_j, eval_j
 
 
@@ -437,7 +445,7 @@ def finetune_batch(cfgs, run_dirs, resume: bool = False, progress: bool = True) 
                     sampled = np.asarray(eval_j(policy, ts.agent, eval_key(done_iters), rtc_scale, "policy"))
                 now = time.time()
                 for r in runs:
-                    m = {k: np.asarray(v)[r.rows, -1].tolist() for k, v in metrics.items()}
+                    m = {k: np.asarray(v)[r.rows].tolist() for k, v in metrics.items()}
                     m["eval/success"] = succ[r.rows].tolist()
                     # wall time of the run so far, summed over the sessions that resumed it (unknown,
                     # and left out, for a run whose earlier rows predate it)

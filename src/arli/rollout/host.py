@@ -102,14 +102,12 @@ class HostPrograms:
         return ts
 
     def train(self, policy, ts: train.TrainState, rtc_scale, n: int):
-        """`n` iterations of one cycle with pi_rl sampling, then the runs' SAC updates; metrics are
-        stacked `[runs, n]` as the jitted scan returns them."""
-        rows = []
+        """`n` iterations of one cycle with pi_rl sampling, then the runs' SAC updates -> (state,
+        the last iteration's metrics `[runs]`), as the jitted block returns them."""
         for _ in range(n):
             ts = self.collect(ts, "policy")
-            ts, m = self._learn(ts)
-            rows.append(m)
-        return ts, jax.tree_util.tree_map(lambda *x: jnp.stack(x, axis=1), *rows)
+            ts, metrics = self._learn(ts)
+        return ts, metrics
 
     def evaluate(self, policy, agent, keys, rtc_scale, mode: sim.ActMode) -> np.ndarray:
         """Success rate per run over `eval_episodes` fresh episodes (`simulate.evaluate`'s keys)."""

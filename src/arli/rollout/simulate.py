@@ -26,6 +26,7 @@ episode starts on a cycle boundary; the frozen final observation stands in for `
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from typing import Literal
 
 import jax
@@ -40,6 +41,24 @@ from arli.policies import flow, rtc
 
 RLState = Literal["naive", "actions", "state", "full"]
 ActMode = Literal["policy", "mean", "warmup", "base"]
+ACT_MODES: tuple[ActMode, ...] = ("policy", "mean", "warmup", "base")
+
+
+def mode_index(act_mode: ActMode) -> jax.Array:
+    """An act mode as the traced index `choose_w` and `residual_edit` also take: one compiled
+    program then serves every mode (evaluation of the base, of pi_rl's mean, of its samples)."""
+    if act_mode not in ACT_MODES:
+        raise ConfigError(f"act_mode must be one of {'|'.join(ACT_MODES)}, got {act_mode!r}")
+    return jnp.int32(ACT_MODES.index(act_mode))
+
+
+def _by_mode(act_mode: ActMode | jax.Array, branches: dict[str, Callable[[], jax.Array]]) -> jax.Array:
+    """The branch of an act mode: chosen at trace time for a name, by `lax.switch` for an index."""
+    if isinstance(act_mode, str):
+        if act_mode not in branches:
+            raise ConfigError(f"act_mode must be one of {'|'.join(ACT_MODES)}, got {act_mode!r}")
+        return branches[act_mode]()
+    return jax.lax.switch(act_mode, [branches[m] for m in ACT_MODES])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -172,19 +191,17 @@ def init_carry(env: Env, spec: RolloutSpec, key: jax.Array) -> Carry:
     return Carry(env_state, obs, jnp.copy(obs), committed, valid, jnp.asarray(True), f)  # no aliased leaves (donation)
 
 
-def choose_w(spec: RolloutSpec, agent, act_mode: ActMode, s_rl, action_dim: int, key) -> jax.Array:
+def choose_w(spec: RolloutSpec, agent, act_mode: ActMode | jax.Array, s_rl, action_dim: int, key) -> jax.Array:
     """The noise w of one decision: pi_rl sampled (`policy`) or its mean (`mean`), the warm-up
-    distribution (`warmup`) or the base policy's N(0, I) (`base`)."""
+    distribution (`warmup`) or the base policy's N(0, I) (`base`); `act_mode` a name or its
+    `mode_index`."""
     H = spec.timing.H
-    if act_mode == "policy":
-        return sac.sample_actions(agent, s_rl, key)
-    if act_mode == "mean":
-        return sac.sample_actions(agent, s_rl, key, deterministic=True)
-    if act_mode == "warmup":
-        return dsrl.sample_warmup_noise(key, spec.noise, H, action_dim, spec.b_w)
-    if act_mode == "base":
-        return dsrl.sample_base_noise(key, spec.noise, H, action_dim)
-    raise ConfigError(f"act_mode must be policy|mean|warmup|base, got {act_mode!r}")
+    return _by_mode(act_mode, {
+        "policy": lambda: sac.sample_actions(agent, s_rl, key),
+        "mean": lambda: sac.sample_actions(agent, s_rl, key, deterministic=True),
+        "warmup": lambda: dsrl.sample_warmup_noise(key, spec.noise, H, action_dim, spec.b_w),
+        "base": lambda: dsrl.sample_base_noise(key, spec.noise, H, action_dim),
+    })
 
 
 def _play(env: Env, env_state, obs, alive, actions, keys, active=None):
@@ -218,16 +235,16 @@ def residual_state(spec: RolloutSpec, obs: jax.Array, base_action: jax.Array) ->
     return residual.residual_obs(spec.rl_obs(obs), base_action)
 
 
-def residual_edit(agent, act_mode: ActMode, x: jax.Array, key: jax.Array, action_dim: int, b_w: float) -> jax.Array:
+def residual_edit(agent, act_mode: ActMode | jax.Array, x: jax.Array, key: jax.Array, action_dim: int, b_w: float) -> jax.Array:
     """Residual RL's a_res `[A]` on x = (s_t, a_t) for an act mode: pi_rl's sample or mean, the
-    warm-up's uniform edit inside [-b_w, b_w], or (the base policy alone) zero."""
-    if act_mode == "policy":
-        return sac.sample_actions(agent, x, key)
-    if act_mode == "mean":
-        return sac.sample_actions(agent, x, key, deterministic=True)
-    if act_mode == "warmup":
-        return jax.random.uniform(key, (action_dim,), minval=-b_w, maxval=b_w) * dsrl.SUPPORT_MARGIN
-    return jnp.zeros((action_dim,), jnp.float32)
+    warm-up's uniform edit inside [-b_w, b_w], or (the base policy alone) zero; `act_mode` a name or
+    its `mode_index`."""
+    return _by_mode(act_mode, {
+        "policy": lambda: sac.sample_actions(agent, x, key),
+        "mean": lambda: sac.sample_actions(agent, x, key, deterministic=True),
+        "warmup": lambda: jax.random.uniform(key, (action_dim,), minval=-b_w, maxval=b_w) * dsrl.SUPPORT_MARGIN,
+        "base": lambda: jnp.zeros((action_dim,), jnp.float32),
+    })
 
 
 def residual_reward(spec: RolloutSpec, success, terminal):
@@ -279,7 +296,7 @@ def run_cycle(
     spec: RolloutSpec,
     policy: flow.FlowPolicy,
     agent: sac.SACAgent | None,
-    act_mode: ActMode,
+    act_mode: ActMode | jax.Array,
     carry: Carry,
     key: jax.Array,
     auto_reset: bool = True,
@@ -396,7 +413,7 @@ def evaluate(
     spec: RolloutSpec,
     policy: flow.FlowPolicy,
     agent: sac.SACAgent | None,
-    act_mode: ActMode,
+    act_mode: ActMode | jax.Array,
     key: jax.Array,
     num_episodes: int,
     rtc_scale: jax.Array | float = 1.0,
