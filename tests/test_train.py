@@ -33,23 +33,26 @@ def test_same_seed_same_result_bitwise():
     assert not all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lc) if x.shape == y.shape)
 
 
-def _counting_toy(traces: dict):
+def _counted_programs():
+    """The toy's block programs (two runs) on an env that counts how often it is traced ->
+    (trace counter, env, spec, policy, (warm, train, evaluate), two runs' train state)."""
+    traces = {"n": 0}
+
     @dataclasses.dataclass(frozen=True)
     class CountingToy(ToyEnv):
         def step(self, s, a, k):
             traces["n"] += 1  # runs only while tracing
             return super().step(s, a, k)
 
-    return CountingToy()
+    env = CountingToy()
+    spec = train.rollout_spec(CFG)
+    policy, _ = train.load_base_policy(CFG, env)
+    ts = jax.vmap(lambda s: train.init_state(CFG, env, spec, s))(np.arange(2))
+    return traces, env, spec, policy, train._block_fns(env, spec, 2, 4), ts
 
 
 def test_training_block_compiles_once():
-    traces = {"n": 0}
-    env = _counting_toy(traces)
-    spec = train.rollout_spec(CFG)
-    policy, _ = train.load_base_policy(CFG, env)
-    _, train_j, _ = train._block_fns(env, spec, 2, 4)
-    ts = jax.vmap(lambda s: train.init_state(CFG, env, spec, s))(np.arange(2))
+    traces, _, _, policy, (_, train_j, _), ts = _counted_programs()
     ts, _ = train_j(policy, ts, np.ones(2, np.float32), 3)
     after_first = traces["n"]
     for n in (3, 3, 2, 1):  # a block of another length (the last, shorter one) runs the same program
@@ -63,12 +66,7 @@ def test_one_evaluation_program_serves_every_act_mode():
     samples traces once and gives what the program specialised to each mode gives."""
     from arli.rollout import simulate as sim
 
-    traces = {"n": 0}
-    env = _counting_toy(traces)
-    spec = train.rollout_spec(CFG)
-    policy, _ = train.load_base_policy(CFG, env)
-    _, _, eval_j = train._block_fns(env, spec, 2, 4)
-    ts = jax.vmap(lambda s: train.init_state(CFG, env, spec, s))(np.arange(2))
+    traces, env, spec, policy, (_, _, eval_j), ts = _counted_programs()
     keys, scale = train._eval_keys(np.arange(2), 3), np.ones(2, np.float32)
     got = {"base": np.asarray(eval_j(policy, ts.agent, keys, scale, "base"))}
     after_first = traces["n"]
