@@ -15,8 +15,8 @@ the log-probability is of, the env receives it clipped to `[env.action_low, env.
 If `jax.device_count() > 1` (e.g. `XLA_FLAGS=--xla_force_host_platform_device_count=2` on a
 2-core CPU, ~2x faster there, DESIGN section 10) the env batch is sharded over the devices. A
 run is reproducible for a seed at the device count it ran on; sharding changes the order of the
-reductions over the env batch, so one and two devices give different experts
-(`benchmarks/ppo_device_probe.py`).
+reductions over the env batch, so one and two devices give different experts; the number of CPU
+cores the process may use does not change it (`benchmarks/ppo_device_probe.py`).
 
     python -m arli.pretrain.ppo --env.level l/mjc_swimmer --out runs/experts/mjc_swimmer.msgpack
 """
