@@ -193,7 +193,8 @@ def recipe_hint(cfg: PretrainConfig, log: list[dict]) -> str:
     length = float(np.mean([r["train/episode_length"] for r in tail])) if tail else float("nan")
     stands_still = bool(tail) and length >= 0.9 * 256
     if cfg.expert_start_solutions:
-        return "train longer (--ppo.total-timesteps) or pick another level: start states did not help"
+        return ("try another --seed, train longer (--ppo.total-timesteps) or pick another level: "
+                "start states did not help")
     if cfg.expert_dense_scale is None or cfg.expert_dense_scale < 1.0:
         if stands_still:
             return (f"its episodes last {length:.0f} of 256 steps (it stands still, away from the hazard): "
