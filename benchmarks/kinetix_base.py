@@ -15,15 +15,19 @@ measured. Cells of an earlier summary.json with the same episode count, preset a
 kept (other levels; for the same policy file, the delays already measured), so a long table can be
 measured a few delays or one level per call, and an interrupted call resumes where it stopped: each
 delay's episodes draw their keys from the seed and d alone, so a table measured in pieces equals one
-measured at once. Each level records the commands that measured it and the SHA-256 of its policy file.
+measured at once. Calls measuring other levels may run at once into the same `--out` (one per core):
+each write takes a lock on the folder and keeps the levels the others wrote meanwhile. Each level
+records the commands that measured it and the SHA-256 of its policy file.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import fcntl
 import hashlib
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -57,9 +61,8 @@ def main() -> None:
            "rtc": dataclasses.asdict(base_cfg.rtc),
            "noise": train.start_noise_description(base_cfg), "levels": {}, "missing": []}
     outdir = Path(args.out)
-    previous = json.loads((outdir / "summary.json").read_text()) if (outdir / "summary.json").exists() else {}
-    if (previous.get("episodes"), previous.get("preset"), previous.get("rtc", out["rtc"])) == (
-            args.episodes, args.preset, out["rtc"]):  # same conditions: its cells stay valid
+    previous = _read(outdir)
+    if same_conditions(previous, out):  # its cells stay valid
         out["levels"] = previous.get("levels", {})
         out["missing"] = [m for m in previous.get("missing", []) if m["level"] not in args.levels]
     for level in args.levels:
@@ -90,20 +93,45 @@ def main() -> None:
                 table.update(base_success_by_delay(cfg, [d], args.episodes, act_mode=mode))
                 record["by_noise"][name] = table = dict(sorted(table.items(), key=lambda kv: int(kv[0])))
                 record["wall_s"] += time.time() - t0
-                write(out, outdir)  # each finished delay is kept
+                write(out, outdir, args.levels)  # each finished delay is kept
                 print(level, name, f"d={d}", json.dumps(table[str(d)]), flush=True)
-    out["missing"] = [m for m in out["missing"] if m["level"] not in out["levels"]]
-    write(out, outdir)
+    write(out, outdir, args.levels)
     plot(out, outdir / "summary.png")
     print(f"wrote {outdir}/summary.json")
 
 
-def write(out: dict, outdir: Path) -> None:
-    """summary.json, each level's `success` derived as its first table (the repeated warm-up one)."""
-    for record in out["levels"].values():
-        if record.get("by_noise"):
-            record["success"] = next(iter(record["by_noise"].values()))
-    checkpoint.write_json(outdir / "summary.json", out)
+def _read(outdir: Path) -> dict:
+    path = outdir / "summary.json"
+    return json.loads(path.read_text()) if path.exists() else {}
+
+
+def same_conditions(a: dict, b: dict) -> bool:
+    """Whether two summaries' cells were measured alike (episodes, preset, RTC), so one keeps the other's."""
+    return (a.get("episodes"), a.get("preset"), a.get("rtc", b["rtc"])) == (b["episodes"], b["preset"], b["rtc"])
+
+
+def write(out: dict, outdir: Path, measuring: list[str]) -> None:
+    """summary.json, each level's `success` derived as its first table (the repeated warm-up one).
+    Under an exclusive lock on `outdir`, the levels (and missing levels) that another call wrote
+    there since this one started are kept beside `measuring`, this call's own."""
+    outdir.mkdir(parents=True, exist_ok=True)
+    fd = os.open(outdir, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        on_disk = _read(outdir)
+        if same_conditions(on_disk, out):
+            for level, record in on_disk.get("levels", {}).items():
+                if level not in measuring:
+                    out["levels"][level] = record
+            out["missing"] += [m for m in on_disk.get("missing", []) if m not in out["missing"]]
+        out["levels"] = dict(sorted(out["levels"].items()))
+        out["missing"] = [m for m in out["missing"] if m["level"] not in out["levels"]]
+        for record in out["levels"].values():
+            if record.get("by_noise"):
+                record["success"] = next(iter(record["by_noise"].values()))
+        checkpoint.write_json(outdir / "summary.json", out)
+    finally:
+        os.close(fd)  # releases the lock
 
 
 def plot(out: dict, path: Path) -> None:
