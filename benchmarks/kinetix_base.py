@@ -123,7 +123,8 @@ def write(out: dict, outdir: Path, measuring: list[str]) -> None:
             for level, record in on_disk.get("levels", {}).items():
                 if level not in measuring:
                     out["levels"][level] = record
-            out["missing"] += [m for m in on_disk.get("missing", []) if m not in out["missing"]]
+            out["missing"] += [m for m in on_disk.get("missing", [])
+                               if m["level"] not in measuring and m not in out["missing"]]
         out["levels"] = dict(sorted(out["levels"].items()))
         out["missing"] = [m for m in out["missing"] if m["level"] not in out["levels"]]
         for record in out["levels"].values():

@@ -44,6 +44,16 @@ def test_calls_on_other_levels_keep_each_others_cells(tmp_path):
     assert disk["missing"] == [{"level": "l/other", "reason": "no policy"}]
 
 
+def test_a_level_measured_again_does_not_take_back_its_old_missing_entry(tmp_path):
+    first = _call()
+    first["missing"].append({"level": "l/mjc_walker", "reason": "no policy file"})
+    kinetix_base.write(first, tmp_path, ["l/mjc_walker"])
+    again = _call()  # as `main` starts it: its own level's old entry dropped, a new reason recorded
+    again["missing"].append({"level": "l/mjc_walker", "reason": "another reason"})
+    kinetix_base.write(again, tmp_path, ["l/mjc_walker"])
+    assert _on_disk(tmp_path)["missing"] == [{"level": "l/mjc_walker", "reason": "another reason"}]
+
+
 def test_cells_of_other_conditions_are_not_taken(tmp_path):
     old = _call(episodes=128)
     old["levels"]["l/mjc_swimmer"] = _level(0.5)
