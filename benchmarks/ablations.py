@@ -3,7 +3,7 @@
     python benchmarks/ablations.py [--studies state delay rl_delay] [--preset cpu_kinetix]
         [--tasks l/mjc_swimmer l/mjc_walker l/car_launch] [--env-steps N] [--eval-every N]
         [--seeds 0 1 2] [--workers 2] [--ray-address auto] [--runs runs/ablations] [--out results/ablations]
-        [--reuse results/kinetix/finetune_100k ...]
+        [--reuse results/kinetix/finetune_100k ...] [--methods arli ...]
 
 Studies (H = 8, e = 4 as the preset; every cell is one `arli compare` of its methods):
 - `state`: which intermediate information pi_rl needs. `dsrl`, `arli_actions`, `arli_state` and
@@ -27,6 +27,13 @@ again (the runs folder may be gone). `--reuse DIR ...` takes cells from finetuni
 same seeds, so they need not train twice. A reused entry names its `source` and keeps its command.
 `missing` lists the cells of the requested studies not yet measured; `--no-train` only writes the
 summary and plots from what is measured or reused.
+
+One call per core: `--methods M ...` trains only those methods of each cell (the summary and
+`missing` still cover every method), and calls that run at once may share one --out; each write
+holds a lock on the folder and keeps the cells other calls wrote there since this one started:
+
+    taskset -c 0 python benchmarks/ablations.py --studies delay --methods arli --workers 1 &
+    taskset -c 1 python benchmarks/ablations.py --studies delay --methods dsrl --workers 1 &
 """
 
 from __future__ import annotations
@@ -114,6 +121,32 @@ def reused(paths: list[str], preset: str, cfg) -> dict[tuple, dict]:
     return out
 
 
+def merge_written(out: Path, entries: dict[tuple, dict], fresh: set[tuple]) -> dict[tuple, dict]:
+    """`entries` with the entries of `out`/summary.json, which other calls may have written since this
+    one read it, taken in, except for the cells this call measured or reused (`fresh`)."""
+    path = out / "summary.json"
+    on_disk = json.loads(path.read_text()) if path.exists() else {}
+    for e in on_disk.get("entries", []):
+        if entry_key(e) not in fresh:
+            entries[entry_key(e)] = e
+    return entries
+
+
+def write(out: Path, entries: dict[tuple, dict], fresh: set[tuple], missing, plots=None) -> dict:
+    """`out`/summary.json from `entries` merged with what is there (`merge_written`), under a lock on
+    `out` so that calls running at once (one per core) keep each other's cells. `missing(entries)`
+    lists the cells still to measure; `plots(summary)`, if given, draws under the same lock. Returns
+    the summary written."""
+    with checkpoint.locked(out):
+        merge_written(out, entries, fresh)
+        summary = {"benchmark": "ablations", "missing": missing(entries),
+                   "entries": sorted(entries.values(), key=lambda e: (e["task"], e["d"], e["d_rl"], e["variant"], e["rtc"]))}
+        checkpoint.write_json(out / "summary.json", summary)
+        if plots is not None:
+            plots(summary)
+    return summary
+
+
 def plot(study: str, entries: list[dict], path: Path, preset: str) -> None:
     """The paper's ablation plots: final success per variant (state), against d (delay), against
     d_rl (rl_delay); stderr over seeds as error bars."""
@@ -177,6 +210,8 @@ def main() -> None:
     p.add_argument("--reuse", nargs="+", default=[], metavar="DIR",
                    help="finetuning summaries whose cells under the same conditions are taken, not trained")
     p.add_argument("--no-train", action="store_true", help="only write the summary and plots of what is measured")
+    p.add_argument("--methods", nargs="+", default=None,
+                   help="train only these methods of each cell (one call per core); summary and missing cover all")
     a = p.parse_args()
     cfg = dataclasses.replace(presets.get_preset(a.preset), env_steps=a.env_steps, seeds=tuple(a.seeds))
     if a.eval_every:
@@ -188,9 +223,14 @@ def main() -> None:
             cfg = dataclasses.replace(cfg, sac=dataclasses.replace(cfg.sac, **{field: value}))
     out = Path(a.out)
     path = out / "summary.json"
-    summary = json.loads(path.read_text()) if path.exists() else {"benchmark": "ablations", "entries": []}
-    entries = {entry_key(e): e for e in summary["entries"]}
-    entries |= reused(a.reuse, a.preset, cfg)
+    studies = [(st, cell) for st in a.studies for cell in cells(st, a.tasks)]
+    unknown = sorted(set(a.methods or []) - {m for _, (_, _, _, ms) in studies for m in ms})
+    if unknown:
+        raise SystemExit(f"--methods {' '.join(unknown)}: not a method of the studies {' '.join(a.studies)}; "
+                         f"choose among {' '.join(dict.fromkeys(m for _, (_, _, _, ms) in studies for m in ms))}")
+    fresh_reused = reused(a.reuse, a.preset, cfg)
+    entries = merge_written(out, dict(fresh_reused), set(fresh_reused))
+    fresh = set(fresh_reused)
     command, t0 = "python " + " ".join(sys.argv), time.time()
 
     def done_in(entries: dict, task: str, d: int, d_rl: int, m: str) -> bool:
@@ -198,28 +238,28 @@ def main() -> None:
         e = entries.get((task, VARIANT[meth.rl_state], meth.rtc, d, d_rl))
         return e is not None and same_budget(e, a.preset, cfg)
 
+    def missing(entries: dict) -> list[str]:
+        return list(dict.fromkeys(f"{task} d={d} d_rl={d_rl} {m}" for _, (task, d, d_rl, ms) in studies
+                                  for m in ms if not done_in(entries, task, d, d_rl, m)))
+
     noise = f"_noise{cfg.env_action_noise:g}" if cfg.env_action_noise else ""
-    for study in a.studies:
-        for task, d, d_rl, methods in cells(study, a.tasks):
-            todo = [m for m in methods if not done_in(entries, task, d, d_rl, m)]
-            print(f"== {study}: {task}, d={d}, d_rl={d_rl}: {' '.join(methods)}"
-                  + (f" ({len(methods) - len(todo)} measured already)" if len(todo) < len(methods) else ""), flush=True)
-            if todo and not a.no_train:
-                timing = dataclasses.replace(cfg.timing, d=d, d_rl=d_rl)
-                ccfg = dataclasses.replace(cfg, env=f"kinetix/{task}", timing=timing)
-                runs = Path(a.runs) / (a.preset + noise) / task.replace("/", "_") / f"d{d}_drl{d_rl}"
-                results = compare.run_methods(ccfg, todo, runs, workers=a.workers, ray_address=a.ray_address)
-                for m, r in results.items():
-                    e = entry(task, m, d, d_rl, r, preset=a.preset, seeds=cfg.seeds, env_action_noise=cfg.env_action_noise,
-                              env_steps=r["env_steps"], run_dir=str(runs / m), command=command, machine=compare.machine())
-                    entries[entry_key(e)] = e
-            summary["missing"] = list(dict.fromkeys(
-                f"{task} d={d} d_rl={d_rl} {m}" for st in a.studies for task, d, d_rl, ms in cells(st, a.tasks)
-                for m in ms if not done_in(entries, task, d, d_rl, m)))
-            summary["entries"] = sorted(entries.values(), key=lambda e: (e["task"], e["d"], e["d_rl"], e["variant"], e["rtc"]))
-            out.mkdir(parents=True, exist_ok=True)
-            checkpoint.write_json(path, summary)
-            plot(study, summary["entries"], out / f"{study}.png", a.preset)
+    for study, (task, d, d_rl, methods) in studies:
+        merge_written(out, entries, fresh)  # a cell another call finished meanwhile is not trained again
+        todo = [m for m in methods if not done_in(entries, task, d, d_rl, m) and (a.methods is None or m in a.methods)]
+        measured = [m for m in methods if done_in(entries, task, d, d_rl, m)]
+        print(f"== {study}: {task}, d={d}, d_rl={d_rl}: {' '.join(methods)}"
+              + (f" ({len(measured)} measured already)" if measured else ""), flush=True)
+        if todo and not a.no_train:
+            timing = dataclasses.replace(cfg.timing, d=d, d_rl=d_rl)
+            ccfg = dataclasses.replace(cfg, env=f"kinetix/{task}", timing=timing)
+            runs = Path(a.runs) / (a.preset + noise) / task.replace("/", "_") / f"d{d}_drl{d_rl}"
+            results = compare.run_methods(ccfg, todo, runs, workers=a.workers, ray_address=a.ray_address)
+            for m, r in results.items():
+                e = entry(task, m, d, d_rl, r, preset=a.preset, seeds=cfg.seeds, env_action_noise=cfg.env_action_noise,
+                          env_steps=r["env_steps"], run_dir=str(runs / m), command=command, machine=compare.machine())
+                entries[entry_key(e)] = e
+                fresh.add(entry_key(e))
+        write(out, entries, fresh, missing, plots=lambda s, study=study: plot(study, s["entries"], out / f"{study}.png", a.preset))
     print(f"wrote {path} ({time.time() - t0:.0f} s)")
 
 

@@ -24,10 +24,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import fcntl
 import hashlib
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -114,10 +112,7 @@ def write(out: dict, outdir: Path, measuring: list[str]) -> None:
     """summary.json, each level's `success` derived as its first table (the repeated warm-up one).
     Under an exclusive lock on `outdir`, the levels (and missing levels) that another call wrote
     there since this one started are kept beside `measuring`, this call's own."""
-    outdir.mkdir(parents=True, exist_ok=True)
-    fd = os.open(outdir, os.O_RDONLY)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX)
+    with checkpoint.locked(outdir):
         on_disk = _read(outdir)
         if same_conditions(on_disk, out):
             for level, record in on_disk.get("levels", {}).items():
@@ -131,8 +126,6 @@ def write(out: dict, outdir: Path, measuring: list[str]) -> None:
             if record.get("by_noise"):
                 record["success"] = next(iter(record["by_noise"].values()))
         checkpoint.write_json(outdir / "summary.json", out)
-    finally:
-        os.close(fd)  # releases the lock
 
 
 def plot(out: dict, path: Path) -> None:

@@ -7,6 +7,8 @@ from __future__ import annotations
 import dataclasses
 import importlib.util
 import json
+import sys
+import threading
 from pathlib import Path
 
 import pytest
@@ -59,3 +61,65 @@ def test_reuse_refuses_what_is_not_a_finetuning_summary(tmp_path):
     bad = _summary(tmp_path, "ablation", benchmark="ablations")
     with pytest.raises(SystemExit, match="not a finetuning summary"):
         ablations.reused([str(bad)], "cpu_kinetix", cfg)
+
+
+def _entry(variant: str, rtc: bool = False, d: int = 4, final: float = 0.5) -> dict:
+    return {"task": "l/mjc_swimmer", "variant": variant, "rtc": rtc, "d": d, "d_rl": d - 1 if d < 4 else 1,
+            "final_success_mean": final, "final_success_stderr": 0.0, "env_steps": 100_000, "seeds": [0, 1, 2], "preset": "cpu_kinetix",
+            "env_action_noise": 0.1}
+
+
+def _one(e: dict) -> dict[tuple, dict]:
+    return {ablations.entry_key(e): e}
+
+
+def _written(out: Path) -> dict[tuple, dict]:
+    return {ablations.entry_key(e): e for e in json.loads((out / "summary.json").read_text())["entries"]}
+
+
+def test_calls_running_at_once_keep_each_others_cells(tmp_path):
+    none_missing = lambda entries: []
+    arli, dsrl = _entry("arli", final=0.3), _entry("dsrl", final=0.1)
+    ablations.write(tmp_path, _one(arli), set(_one(arli)), none_missing)
+    ablations.write(tmp_path, _one(dsrl), set(_one(dsrl)), none_missing)  # started before arli was written
+    assert _written(tmp_path) == _one(arli) | _one(dsrl)
+    # a call's stale copy of a cell it did not measure leaves the newer entry on disk alone
+    newer = arli | {"final_success_mean": 0.4}
+    ablations.write(tmp_path, _one(newer), set(_one(newer)), none_missing)
+    ablations.write(tmp_path, _one(arli) | _one(dsrl), set(_one(dsrl)), none_missing)
+    assert _written(tmp_path)[ablations.entry_key(arli)]["final_success_mean"] == 0.4
+    # and `missing` is computed from the merged entries
+    s = ablations.write(tmp_path, {}, set(), lambda entries: sorted(k[1] for k in entries))
+    assert s["missing"] == ["arli", "dsrl"]
+
+    def measure(d: int) -> None:
+        for k in range(20):
+            e = _entry("arli_state", d=d, final=k / 19)
+            ablations.write(tmp_path, _one(e), set(_one(e)), none_missing)
+
+    threads = [threading.Thread(target=measure, args=(d,)) for d in (2, 3, 4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    got = _written(tmp_path)
+    assert len(got) == 5 and all(got[("l/mjc_swimmer", "arli_state", False, d, d - 1 if d < 4 else 1)]["final_success_mean"] == 1.0
+                                 for d in (2, 3, 4))
+
+
+def _main(monkeypatch, *args: str) -> None:
+    monkeypatch.setattr(sys, "argv", ["ablations.py", *args])
+    ablations.main()
+
+
+def test_methods_restricts_what_trains_and_missing_still_names_every_cell(tmp_path, monkeypatch):
+    out = tmp_path / "ab"
+    with pytest.raises(SystemExit, match="--methods arli_state: not a method of the studies delay"):
+        _main(monkeypatch, "--studies", "delay", "--methods", "arli_state", "--out", str(out))
+    assert not out.exists()
+    ablations.write(out, _one(_entry("dsrl", d=2)), set(), lambda e: [])  # a cell another call wrote
+    _main(monkeypatch, "--studies", "delay", "--methods", "dsrl", "--no-train", "--out", str(out))
+    s = json.loads((out / "summary.json").read_text())
+    assert [(e["variant"], e["d"]) for e in s["entries"]] == [("dsrl", 2)]
+    assert len(s["missing"]) == 11 and "l/mjc_swimmer d=2 d_rl=1 dsrl" not in s["missing"]
+    assert "l/mjc_swimmer d=3 d_rl=2 arli_rtc" in s["missing"] and (out / "delay.png").exists()
