@@ -118,23 +118,28 @@ def _affinity(_):
     import os
     import time
 
-    time.sleep(0.5)  # both workers start before either returns
-    return sorted(os.sched_getaffinity(0))
+    time.sleep(0.5)  # gives the other workers time to take a task
+    return os.getpid(), sorted(os.sched_getaffinity(0))
 
 
 def test_local_workers_are_pinned_one_core_each():
     import concurrent.futures as cf
     import multiprocessing as mp
     import os
+    import time
 
     from arli.experiments.compare import _exit_with_parent
 
     cores = tuple(sorted(os.sched_getaffinity(0)))
     ctx = mp.get_context("spawn")
     n = min(2, len(cores))
+    by_worker: dict[int, tuple] = {}
     with cf.ProcessPoolExecutor(n, mp_context=ctx, initializer=_exit_with_parent,
                                 initargs=(os.getpid(), ctx.Value("i", 0), cores)) as pool:
-        seen = sorted(tuple(x) for x in pool.map(_affinity, range(n)))
+        deadline = time.time() + 300  # on a busy CPU one worker may take every task until the other is up
+        while len(by_worker) < n and time.time() < deadline:
+            by_worker |= {pid: tuple(aff) for pid, aff in pool.map(_affinity, range(n))}
+    seen = sorted(by_worker.values())
     assert seen == [(c,) for c in cores[:n]]  # one core each, and different ones
 
 
