@@ -184,7 +184,7 @@ RECIPES = """\
 | no solve with dense scale 1.0; its progress stalls at a gap or obstacle | `--expert-dense-scale 1.0 --expert-start-solutions 8` | l/car_launch |
 | no solve with start states either | more steps (`--ppo.total-timesteps`), or another level |  |
 """
-"""The decision table `arli pretrain` follows when an expert solves nothing (README, model cards)."""
+"""The decision table `arli pretrain` follows when an expert solves nothing (docs/guide.md, model cards)."""
 
 
 def recipe_hint(cfg: PretrainConfig, log: list[dict]) -> str:
