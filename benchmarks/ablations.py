@@ -183,6 +183,16 @@ def plot(study: str, entries: list[dict], path: Path, preset: str) -> None:
                     ax.errorbar([e[axis] for e in es], [e["final_success_mean"] for e in es],
                                 yerr=[e["final_success_stderr"] for e in es], marker="o", capsize=3,
                                 label=f"{variant}{' + RTC' if rtc else ''}")
+        for rtc in (False, True):  # the base policy under the same conditions, one per execution
+            base = {}
+            for e in rows:
+                if e["rtc"] == rtc and e.get("base_success") is not None:
+                    base.setdefault(e[axis], e["base_success"])
+            if base:
+                xs = sorted(base)
+                ax.plot(xs, [base[x] for x in xs], ls="--", marker=".", color="0.35" if rtc else "0.65",
+                        label=f"base{' + RTC' if rtc else ' (naive)'}")
+        ax.set_xticks(sorted({e[axis] for e in rows}) or [0])
         ax.set(xlabel=axis, ylabel="final success", ylim=(0, 1.05), title=f"{SWIMMER}: sensitivity to {axis}")
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=8)
