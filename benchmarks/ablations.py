@@ -25,8 +25,11 @@ again (the runs folder may be gone). `--reuse DIR ...` takes cells from finetuni
 (`benchmarks/kinetix_finetune.py`'s `summary.json`) run under the same conditions: the matrix's
 `dsrl`, `dsrl_rtc`, `arli` and `arli_rtc` at d = 4, d_rl = 1 are the state study's cells with the
 same seeds, so they need not train twice. A reused entry names its `source` and keeps its command.
-`missing` lists the cells of the requested studies not yet measured; `--no-train` only writes the
-summary and plots from what is measured or reused.
+`missing` lists the cells of all three studies (the state study on --tasks) not yet measured,
+whichever studies this call trains; `--no-train` only writes the summary and plots from what is
+measured or reused. An entry's `env_steps` is its budget per seed (the cell's condition, as in the
+finetuning summaries); `env_steps_done` is the mean count the seeds' runs ended at, a little short
+of the budget when the last iteration's env steps do not divide it.
 
 One call per core: `--methods M ...` trains only those methods of each cell (the summary and
 `missing` still cover every method), and calls that run at once may share one --out; each write
@@ -52,6 +55,7 @@ from arli.experiments import compare
 from arli.methods import get_method
 
 SWIMMER = "l/mjc_swimmer"
+STUDIES = ("state", "delay", "rl_delay")
 
 
 def cells(study: str, tasks: list[str]) -> list[tuple[str, int, int, list[str]]]:
@@ -72,6 +76,13 @@ VARIANT = {"naive": "dsrl", "actions": "arli_actions", "state": "arli_state", "f
 
 def entry_key(e: dict) -> tuple:
     return e["task"], e["variant"], e["rtc"], e["d"], e["d_rl"]
+
+
+def trained_entry(task: str, method: str, d: int, d_rl: int, r: dict, cfg, preset: str, **extra) -> dict:
+    """The entry of a cell this benchmark trained (`compare.run_methods`' result `r`), recorded at
+    its budget `cfg.env_steps` like a finetuning summary's cells, with the count its runs reached."""
+    return entry(task, method, d, d_rl, r, preset=preset, seeds=cfg.seeds, env_action_noise=cfg.env_action_noise,
+                 env_steps=cfg.env_steps, env_steps_done=float(r["env_steps"]), **extra)
 
 
 def same_budget(e: dict, preset: str, cfg) -> bool:
@@ -204,7 +215,7 @@ def plot(study: str, entries: list[dict], path: Path, preset: str) -> None:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--studies", nargs="+", default=["state", "delay", "rl_delay"])
+    p.add_argument("--studies", nargs="+", default=list(STUDIES), choices=STUDIES)
     p.add_argument("--preset", default="cpu_kinetix")
     p.add_argument("--tasks", nargs="+", default=[SWIMMER, "l/mjc_walker", "l/car_launch"], help="tasks of the state study")
     p.add_argument("--env-steps", type=int, default=100_000)
@@ -248,8 +259,8 @@ def main() -> None:
         e = entries.get((task, VARIANT[meth.rl_state], meth.rtc, d, d_rl))
         return e is not None and same_budget(e, a.preset, cfg)
 
-    def missing(entries: dict) -> list[str]:
-        return list(dict.fromkeys(f"{task} d={d} d_rl={d_rl} {m}" for _, (task, d, d_rl, ms) in studies
+    def missing(entries: dict) -> list[str]:  # over every study, so that one study's call keeps the others' list
+        return list(dict.fromkeys(f"{task} d={d} d_rl={d_rl} {m}" for st in STUDIES for (task, d, d_rl, ms) in cells(st, a.tasks)
                                   for m in ms if not done_in(entries, task, d, d_rl, m)))
 
     noise = f"_noise{cfg.env_action_noise:g}" if cfg.env_action_noise else ""
@@ -265,8 +276,8 @@ def main() -> None:
             runs = Path(a.runs) / (a.preset + noise) / task.replace("/", "_") / f"d{d}_drl{d_rl}"
             results = compare.run_methods(ccfg, todo, runs, workers=a.workers, ray_address=a.ray_address)
             for m, r in results.items():
-                e = entry(task, m, d, d_rl, r, preset=a.preset, seeds=cfg.seeds, env_action_noise=cfg.env_action_noise,
-                          env_steps=r["env_steps"], run_dir=str(runs / m), command=command, machine=compare.machine())
+                e = trained_entry(task, m, d, d_rl, r, cfg, a.preset, run_dir=str(runs / m), command=command,
+                                  machine=compare.machine())
                 entries[entry_key(e)] = e
                 fresh.add(entry_key(e))
         write(out, entries, fresh, missing, plots=lambda s, study=study: plot(study, s["entries"], out / f"{study}.png", a.preset))

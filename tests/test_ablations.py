@@ -121,5 +121,18 @@ def test_methods_restricts_what_trains_and_missing_still_names_every_cell(tmp_pa
     _main(monkeypatch, "--studies", "delay", "--methods", "dsrl", "--no-train", "--out", str(out))
     s = json.loads((out / "summary.json").read_text())
     assert [(e["variant"], e["d"]) for e in s["entries"]] == [("dsrl", 2)]
-    assert len(s["missing"]) == 11 and "l/mjc_swimmer d=2 d_rl=1 dsrl" not in s["missing"]
-    assert "l/mjc_swimmer d=3 d_rl=2 arli_rtc" in s["missing"] and (out / "delay.png").exists()
+    # `missing` names the 41 other distinct cells of all three studies, not only the delay study's
+    assert len(s["missing"]) == 41 and "l/mjc_swimmer d=2 d_rl=1 dsrl" not in s["missing"]
+    assert {"l/mjc_swimmer d=3 d_rl=2 arli_rtc", "l/car_launch d=4 d_rl=1 arli_state", "l/mjc_swimmer d=4 d_rl=0 arli"} <= set(s["missing"])
+    assert (out / "delay.png").exists()
+
+
+def test_a_trained_cell_is_recorded_at_its_budget_and_counts_as_measured():
+    """A cell whose seeds stopped a few env steps short of the budget (the last iteration's steps
+    do not divide it) is measured at that budget, so a rerun does not train it again."""
+    cfg = dataclasses.replace(presets.get_preset("cpu_kinetix"), env_steps=100_000, seeds=(0, 1, 2))
+    r = _method([0.2, 0.3, 0.4]) | {"env_steps": 99_764.0}
+    e = ablations.trained_entry("l/mjc_swimmer", "dsrl", 2, 1, r, cfg, "cpu_kinetix", command="c")
+    assert e["env_steps"] == 100_000 and e["env_steps_done"] == 99_764.0 and e["command"] == "c"
+    assert ablations.same_budget(e, "cpu_kinetix", cfg)
+    assert not ablations.same_budget(e, "cpu_kinetix", dataclasses.replace(cfg, env_steps=200_000))
