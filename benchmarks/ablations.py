@@ -29,7 +29,8 @@ same seeds, so they need not train twice. A reused entry names its `source` and 
 whichever studies this call trains; `--no-train` only writes the summary and plots from what is
 measured or reused. An entry's `env_steps` is its budget per seed (the cell's condition, as in the
 finetuning summaries); `env_steps_done` is the mean count the seeds' runs ended at, a little short
-of the budget when the last iteration's env steps do not divide it.
+of the budget: the loop runs the budget's cycles, and a cycle in which an episode ends counts only
+the steps played before that end.
 
 One call per core: `--methods M ...` trains only those methods of each cell (the summary and
 `missing` still cover every method), and calls that run at once may share one --out; each write

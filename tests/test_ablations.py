@@ -128,8 +128,9 @@ def test_methods_restricts_what_trains_and_missing_still_names_every_cell(tmp_pa
 
 
 def test_a_trained_cell_is_recorded_at_its_budget_and_counts_as_measured():
-    """A cell whose seeds stopped a few env steps short of the budget (the last iteration's steps
-    do not divide it) is measured at that budget, so a rerun does not train it again."""
+    """A cell whose seeds ended a few env steps short of the budget (a cycle in which an episode
+    ends counts only the steps before that end) is measured at that budget, so a rerun does not
+    train it again."""
     cfg = dataclasses.replace(presets.get_preset("cpu_kinetix"), env_steps=100_000, seeds=(0, 1, 2))
     r = _method([0.2, 0.3, 0.4]) | {"env_steps": 99_764.0}
     e = ablations.trained_entry("l/mjc_swimmer", "dsrl", 2, 1, r, cfg, "cpu_kinetix", command="c")
