@@ -246,6 +246,7 @@ def main() -> None:
     out = Path(a.out)
     path = out / "summary.json"
     studies = [(st, cell) for st in a.studies for cell in cells(st, a.tasks)]
+    every_cell = [cell for st in STUDIES for cell in cells(st, a.tasks)]  # what `missing` covers, whichever studies train
     unknown = sorted(set(a.methods or []) - {m for _, (_, _, _, ms) in studies for m in ms})
     if unknown:
         raise SystemExit(f"--methods {' '.join(unknown)}: not a method of the studies {' '.join(a.studies)}; "
@@ -260,8 +261,8 @@ def main() -> None:
         e = entries.get((task, VARIANT[meth.rl_state], meth.rtc, d, d_rl))
         return e is not None and same_budget(e, a.preset, cfg)
 
-    def missing(entries: dict) -> list[str]:  # over every study, so that one study's call keeps the others' list
-        return list(dict.fromkeys(f"{task} d={d} d_rl={d_rl} {m}" for st in STUDIES for (task, d, d_rl, ms) in cells(st, a.tasks)
+    def missing(entries: dict) -> list[str]:
+        return list(dict.fromkeys(f"{task} d={d} d_rl={d_rl} {m}" for task, d, d_rl, ms in every_cell
                                   for m in ms if not done_in(entries, task, d, d_rl, m)))
 
     noise = f"_noise{cfg.env_action_noise:g}" if cfg.env_action_noise else ""
