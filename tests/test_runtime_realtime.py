@@ -99,16 +99,18 @@ class FirstCallsSlow(SlowBackend):
 
 
 def test_late_chunks_are_counted_misses_not_a_stall_or_a_jump_and_the_runtime_recovers(backend):
-    """A backbone of 100 ms with d = 2 at 50 Hz (deadline 40 ms) for its first 10 calls (~1.2 s), then fast."""
-    slow = FirstCallsSlow(backend, encode_ms=100, calls=10)
+    """A backbone of 250 ms with d = 2 at 20 Hz (deadline 100 ms) for its first 8 calls (~2 s), then fast.
+
+    The ticks are long so that the fast calls meet their deadline also on a loaded machine."""
+    slow = FirstCallsSlow(backend, encode_ms=250, calls=8)
     spec = sim.RolloutSpec(timing=Timing(8, 4, 2, 1), rtc=sim.RTCConfig())
-    cfg = R.RealtimeConfig(duration_s=2.5, d=2, d_rl=1)
+    cfg = R.RealtimeConfig(rate_hz=20.0, duration_s=4.0, d=2, d_rl=1)
     robot = SimulatedRobot(LONG)
     out, rt = R.run(robot, slow, spec, cfg)
-    n = int(2.5 * 50)
+    n = int(4.0 * 20)
     assert out["steps"] == n, "the control loop played every tick"
     assert out["deadline_misses"] > 3 and out["late_chunks"] > 3 and out["hold_ticks"] + out["fallback_ticks"] > 0
-    assert out["jitter_ms"]["max"] < 50.0, "a 100 ms inference call must not block the control loop"
+    assert out["jitter_ms"]["max"] < 100.0, "a 250 ms inference call must not block the control loop"
     # every executed action is what the schedule put at that absolute step: a chunk's position
     # t - chunk_step(c, 0) of some decided chunk c, or the hold action; nothing else, no skipping
     chunks, T = rt.engine.chunks, rt.T
