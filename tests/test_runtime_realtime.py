@@ -107,8 +107,7 @@ def test_late_chunks_are_counted_misses_not_a_stall_or_a_jump_and_the_runtime_re
     cfg = R.RealtimeConfig(rate_hz=20.0, duration_s=4.0, d=2, d_rl=1)
     robot = SimulatedRobot(LONG)
     out, rt = R.run(robot, slow, spec, cfg)
-    n = int(4.0 * 20)
-    assert out["steps"] == n, "the control loop played every tick"
+    assert out["steps"] == int(cfg.duration_s * cfg.rate_hz), "the control loop played every tick"
     assert out["deadline_misses"] > 3 and out["late_chunks"] > 3 and out["hold_ticks"] + out["fallback_ticks"] > 0
     assert out["jitter_ms"]["max"] < 100.0, "a 250 ms inference call must not block the control loop"
     # every executed action is what the schedule put at that absolute step: a chunk's position
