@@ -44,7 +44,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import json
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -110,6 +112,21 @@ def entry(task: str, method: str, d: int, d_rl: int, r: dict, *, preset: str, se
     return e | extra
 
 
+def method_command(task_record: dict, method: str) -> str | None:
+    """The command of a finetuning task record that trained `method`: of the commands a merged matrix
+    lists (one per call), the one whose `--methods` names it, else one without `--methods` (the
+    default methods), else the record's only command."""
+    commands = [c for c in task_record.get("commands") or [task_record.get("command")] if c]
+    unnamed = None
+    for c in commands:
+        words = shlex.split(c)
+        if "--methods" not in words:
+            unnamed = unnamed or c
+        elif method in itertools.takewhile(lambda w: not w.startswith("--"), words[words.index("--methods") + 1:]):
+            return c
+    return unnamed or (commands[0] if len(commands) == 1 else None)
+
+
 def reused(paths: list[str], preset: str, cfg) -> dict[tuple, dict]:
     """Cells of finetuning summaries measured under this call's conditions (`same_budget`), by entry key."""
     out = {}
@@ -126,7 +143,7 @@ def reused(paths: list[str], preset: str, cfg) -> dict[tuple, dict]:
                     continue
                 e = entry(task, m, s["d"], s["d_rl"], r, preset=s.get("preset"), seeds=s.get("seeds", []),
                           env_action_noise=s.get("env_action_noise"), env_steps=t["env_steps"],
-                          command=(t.get("commands") or [t.get("command")])[0], machine=s.get("machine"),
+                          command=method_command(t, m), machine=s.get("machine"),
                           source=str(path))
                 if same_budget(e, preset, cfg):
                     out[entry_key(e)] = e

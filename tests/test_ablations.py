@@ -54,6 +54,24 @@ def test_reuse_takes_matching_cells_only(tmp_path):
     assert ablations.reused([str(good)], "cpu_kinetix", dataclasses.replace(cfg, env_steps=50_000)) == {}
 
 
+def test_a_reused_cell_keeps_the_command_that_trained_its_method(tmp_path):
+    """A merged matrix lists one command per call; each reused entry names its own method's."""
+    run = "python benchmarks/kinetix_finetune.py --tasks l/mjc_swimmer --methods {} --workers 1 --out x"
+    cmds = [run.format("arli_rtc"), run.format("dsrl dsrl_rtc"), run.format("residual")]
+    cfg = dataclasses.replace(presets.get_preset("cpu_kinetix"), env_steps=100_000)
+    path = _summary(tmp_path, "merged")
+    s = json.loads((path / "summary.json").read_text())
+    s["tasks"]["l/mjc_swimmer"]["commands"] = cmds
+    (path / "summary.json").write_text(json.dumps(s))
+    got = ablations.reused([str(path)], "cpu_kinetix", cfg)
+    assert got[("l/mjc_swimmer", "arli", True, 4, 1)]["command"] == cmds[0]
+    assert got[("l/mjc_swimmer", "dsrl", False, 4, 1)]["command"] == cmds[1]
+    default = "python benchmarks/kinetix_finetune.py --tasks l/mjc_swimmer"  # no --methods: the default methods
+    assert ablations.method_command({"commands": [cmds[2], default]}, "arli") == default
+    assert ablations.method_command({"commands": [cmds[2], cmds[0]]}, "arli") is None  # no call trained it
+    assert ablations.method_command({"command": cmds[2]}, "arli") == cmds[2]  # a record's only command stands
+
+
 def test_reuse_refuses_what_is_not_a_finetuning_summary(tmp_path):
     cfg = presets.get_preset("cpu_kinetix")
     with pytest.raises(SystemExit, match="no summary.json"):
