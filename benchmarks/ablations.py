@@ -24,7 +24,8 @@ A cell already in `summary.json` at the same preset, seeds, env noise and env st
 again (the runs folder may be gone). `--reuse DIR ...` takes cells from finetuning summaries
 (`benchmarks/kinetix_finetune.py`'s `summary.json`) run under the same conditions: the matrix's
 `dsrl`, `dsrl_rtc`, `arli` and `arli_rtc` at d = 4, d_rl = 1 are the state study's cells with the
-same seeds, so they need not train twice. A reused entry names its `source` and keeps its command.
+same seeds, so they need not train twice. A reused entry names its `source` and the command that
+trained its method.
 `missing` lists the cells of all three studies (the state study on --tasks) not yet measured,
 whichever studies this call trains; `--no-train` only writes the summary and plots from what is
 measured or reused. An entry's `env_steps` is its budget per seed (the cell's condition, as in the
