@@ -114,9 +114,12 @@ def entry(task: str, method: str, d: int, d_rl: int, r: dict, *, preset: str, se
 
 
 def method_command(task_record: dict, method: str) -> str | None:
-    """The command of a finetuning task record that trained `method`: of the commands a merged matrix
-    lists (one per call), the one whose `--methods` names it, else one without `--methods` (the
-    default methods), else the record's only command."""
+    """The command of a finetuning task record that trained `method`: the one its method record keeps,
+    else (summaries written before method records kept one) of the commands a merged matrix lists (one
+    per call) the one whose `--methods` names it, else one without `--methods` (the default methods),
+    else the record's only command."""
+    if own := task_record.get("methods", {}).get(method, {}).get("command"):
+        return own
     commands = [c for c in task_record.get("commands") or [task_record.get("command")] if c]
     unnamed = None
     for c in commands:

@@ -70,6 +70,8 @@ def test_a_reused_cell_keeps_the_command_that_trained_its_method(tmp_path):
     assert ablations.method_command({"commands": [cmds[2], default]}, "arli") == default
     assert ablations.method_command({"commands": [cmds[2], cmds[0]]}, "arli") is None  # no call trained it
     assert ablations.method_command({"command": cmds[2]}, "arli") == cmds[2]  # a record's only command stands
+    own = {"commands": cmds, "methods": {"arli": {"command": cmds[1]}}}
+    assert ablations.method_command(own, "arli") == cmds[1]  # a method record's own command comes first
 
 
 def test_reuse_refuses_what_is_not_a_finetuning_summary(tmp_path):
