@@ -231,7 +231,7 @@ def main() -> None:
                                                "final_success_sampled_mean", "final_success_sampled_stderr",
                                                "final_success_sampled_per_seed", "curve_sampled", "successes_per_hour_mean",
                                                "successes_per_hour_per_seed", "wall_s", "env_steps_per_s",
-                                               "updates_per_s") if k in r} | {"command": summary["command"]}
+                                               "updates_per_s", "diagnostics") if k in r} | {"command": summary["command"]}
                            for m, r in s["methods"].items()}},
         }
         if args.env_throughput:

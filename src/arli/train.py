@@ -492,11 +492,22 @@ def _summary(run: _Run, batch: list[str], digest: str, wall_s: float, num_update
         "train_curve": _curve(h, "train/episode_success"),
         **({"final_success_sampled": h[-1]["eval/success_sampled"], "curve_sampled": _curve(h, "eval/success_sampled")}
            if "eval/success_sampled" in h[-1] else {}),
+        "diagnostics": diagnostics(h),
         "batched_with": [m for m in batch if m != run.cfg.method],
         "wall_s": h[-1].get("time/wall_s"),  # None for a run whose metrics predate `time/wall_s`
         "session_wall_s": wall_s,
         "updates": int(h[-1]["iteration"]) * num_updates,  # SAC gradient steps per seed
     }
+
+
+DIAGNOSTICS = ("actor/temperature", "actor/entropy", "critic/q_mean", "critic/q_ensemble_std", "critic/loss",
+               "actor/loss", "actor/w_abs", "actor/w_saturation", "actor/mean_w_abs", "actor/mean_w_saturation")
+"""SAC's diagnostics a summary keeps per evaluation point (each the mean over the block's last updates)."""
+
+
+def diagnostics(history: list[dict]) -> dict[str, list[list[float]]]:
+    """Per diagnostic, its [env_steps, mean, stderr] over seeds at each evaluation point that has it."""
+    return {k: c for k in DIAGNOSTICS if (c := _curve(history, k))}
 
 
 def _curve(history: list[dict], key: str) -> list[list[float]]:

@@ -385,6 +385,11 @@ def temperature_loss(log_alpha: jax.Array, log_prob: jax.Array, target_entropy: 
     return -jnp.exp(log_alpha) * jnp.mean(jax.lax.stop_gradient(log_prob) + target_entropy)
 
 
+def noise_stats(prefix: str, w: jax.Array, b_w: float) -> dict[str, jax.Array]:
+    """Mean |w| and its saturation, the fraction of coordinates with |w| > 0.99 b_w."""
+    return {f"{prefix}_abs": jnp.abs(w).mean(), f"{prefix}_saturation": (jnp.abs(w) > 0.99 * b_w).mean()}
+
+
 @jax.jit
 def update(agent: SACAgent, batch: Batch, key: jax.Array) -> tuple[SACAgent, dict[str, jax.Array]]:
     """One SAC gradient step (critic, actor, temperature, Polyak target); returns a new agent."""
@@ -451,6 +456,10 @@ def update(agent: SACAgent, batch: Batch, key: jax.Array) -> tuple[SACAgent, dic
         "actor/temperature": jnp.exp(log_alpha),
         "actor/temperature_loss": t_loss,
         "actor/grad_norm": optax.tree.norm(a_grads),
+        # pi_rl's noise: sampled (on s') and its deterministic mean (on s), and the share of
+        # coordinates within 1% of the bound b_w (tanh saturation)
+        **noise_stats("actor/w", next_actions, config.b_w),
+        **noise_stats("actor/mean_w", config.b_w * jnp.tanh(_dist(config, actor, batch["obs"])[0]), config.b_w),
     }
     new_agent = agent.replace(
         actor=actor,

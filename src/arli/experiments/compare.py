@@ -154,6 +154,7 @@ def summarise(benchmark: str, cfg: presets.FinetuneConfig, results: dict, base_b
             "train_success_per_seed": [float(x) for x in r.get("train_success", [])],
             "curve": r["curve"],
             "train_curve": r.get("train_curve", []),
+            "diagnostics": r.get("diagnostics", {}),
         }
         if r.get("successes_per_hour") is not None:
             methods[m] |= {"successes_per_hour_mean": float(np.mean(r["successes_per_hour"])),
