@@ -300,7 +300,7 @@ def main() -> None:
             results = compare.run_methods(ccfg, todo, runs, workers=a.workers, ray_address=a.ray_address)
             for m, r in results.items():
                 e = trained_entry(task, m, d, d_rl, r, cfg, a.preset, run_dir=str(runs / m), command=command,
-                                  machine=compare.machine())
+                                  machine=checkpoint.machine())
                 entries[entry_key(e)] = e
                 fresh.add(entry_key(e))
         write(out, entries, fresh, missing, plots=lambda s, study=study: plot(study, s["entries"], out / f"{study}.png", a.preset))

@@ -27,7 +27,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from arli import checkpoint, presets  # noqa: E402
-from arli.experiments.compare import base_success_by_delay, machine  # noqa: E402
+from arli.checkpoint import machine  # noqa: E402
+from arli.experiments.compare import base_success_by_delay  # noqa: E402
 from arli.policies import flow  # noqa: E402
 from arli.pretrain import aloha, aloha_dataset  # noqa: E402
 

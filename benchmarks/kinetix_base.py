@@ -5,7 +5,7 @@ under the conditions a finetuning run starts from.
 
 Each cell is the base policy's success over `--episodes` fresh episodes with the `--preset`'s env
 action noise (cpu_kinetix: 0.1, RTC's benchmark) and first-chunk rule, drawing its noise `w` as
-the finetuning warm-up does (N(0, 1) clipped into pi_rl's support +-0.999 b_w; `train.start_mode`),
+the finetuning warm-up does (N(0, 1) clipped into pi_rl's support +-0.999 b_w; `loop.start_mode`),
 once per noise parametrisation in `--noise` (repeated: one action-sized vector along the chunk,
 the paper's; full: the whole chunk). `--normal` adds the base's own noise (repeated; N(0, I)
 unless the preset's `noise.base_sigma` says otherwise) for reference.
@@ -35,7 +35,8 @@ from arli.agents import dsrl
 from arli.envs import registry
 from arli.envs.registry import base_policy_path
 from arli.experiments import plots
-from arli.experiments.compare import base_success_by_delay, machine
+from arli.checkpoint import machine
+from arli.experiments.compare import base_success_by_delay
 
 
 def main() -> None:

@@ -22,7 +22,8 @@ import time
 from pathlib import Path
 
 from arli import checkpoint, presets, train
-from arli.experiments.compare import base_success_by_delay, machine
+from arli.checkpoint import machine
+from arli.experiments.compare import base_success_by_delay
 from arli.policies import flow
 from arli.pretrain import demos
 

@@ -26,7 +26,6 @@ from pathlib import Path
 import numpy as np
 
 from arli import checkpoint
-from arli.experiments import compare
 
 TASK = "l/mjc_swimmer"
 MATRIX = Path("results/kinetix/finetune_100k/summary.json")
@@ -82,7 +81,7 @@ def merge(out: Path) -> dict:
                 points.append(_point(s["tasks"][TASK], method, utd, critics, s["tasks"][TASK]["env_steps"], str(f)))
     ceiling = out.parent / "ceiling" / "summary.json"
     summary = {"benchmark": "kinetix_compute", "task": TASK, "command": "python " + " ".join(sys.argv),
-               "machine": compare.machine(), "d": 4, "d_rl": 1, "env_action_noise": 0.1, "points": points,
+               "machine": checkpoint.machine(), "d": 4, "d_rl": 1, "env_action_noise": 0.1, "points": points,
                "missing": [n for n in CELLS if not any(p["source"].endswith(f"{n}/summary.json") for p in points)],
                "ceiling": json.loads(ceiling.read_text()).get("levels", {}).get(TASK) if ceiling.exists() else None}
     checkpoint.write_json(out / "summary.json", summary)

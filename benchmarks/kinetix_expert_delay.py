@@ -19,7 +19,7 @@ import jax.numpy as jnp
 
 from arli import checkpoint
 from arli.envs.kinetix import KinetixConfig, make_kinetix
-from arli.experiments.compare import machine
+from arli.checkpoint import machine
 from arli.pretrain import ppo
 
 

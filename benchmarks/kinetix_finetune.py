@@ -199,7 +199,7 @@ def main() -> None:
                                       residual_sac=dataclasses.replace(cfg.residual_sac, **{field: value}))
     t0 = time.time()
     summary = {"benchmark": "kinetix", "preset": args.preset, "command": "python " + " ".join(sys.argv),
-               "machine": compare.machine(), "seeds": list(cfg.seeds), "env_steps": cfg.env_steps,
+               "machine": checkpoint.machine(), "seeds": list(cfg.seeds), "env_steps": cfg.env_steps,
                "d": cfg.timing.d, "d_rl": cfg.timing.d_rl, "tasks": {}}
     out = Path(args.out)
     previous = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else {}

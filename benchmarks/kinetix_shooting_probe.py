@@ -24,7 +24,7 @@ import numpy as np
 
 from arli import checkpoint
 from arli.envs.kinetix import KinetixConfig, make_kinetix
-from arli.experiments.compare import machine
+from arli.checkpoint import machine
 from arli.pretrain import search
 
 

@@ -26,10 +26,10 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-from arli import checkpoint, presets, train
+from arli import checkpoint, loop, presets, train
 from arli.agents import sac
 from arli.envs import registry
-from arli.experiments.compare import machine
+from arli.checkpoint import machine
 
 
 def timed(fn, *args, repeats=3):
@@ -88,8 +88,8 @@ def loop_throughput(cfg, methods, iters: int, repeats: int = 2, before_timing=la
     cfgs = [dataclasses.replace(cfg, method=m) for m in methods]
     env, spec, policy, seeds, rtc = train.setup_batch(cfgs)
     num_updates = cfg.sac.utd * cfg.num_envs
-    warm_j, train_j, eval_j = train._block_fns(env, spec, num_updates, cfg.eval_episodes)
-    ts = jax.vmap(lambda s: train.init_state(cfg, env, spec, s))(seeds)
+    warm_j, train_j, eval_j = loop.jitted_programs(env, spec, num_updates, cfg.eval_episodes)
+    ts = jax.vmap(lambda s: loop.init_state(cfg, env, spec, s))(seeds)
     ts = jax.tree_util.tree_map(lambda x: x.copy(), ts)
     ts = warm_j(policy, ts, rtc, cfg.warmup_transitions // cfg.num_envs)  # the buffer a run starts training from
     t = time.perf_counter()

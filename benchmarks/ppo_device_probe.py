@@ -24,7 +24,7 @@ import sys
 from pathlib import Path
 
 from arli import checkpoint
-from arli.experiments.compare import machine
+from arli.checkpoint import machine
 
 CHILD = """
 import json, sys, jax, numpy as np

@@ -23,12 +23,13 @@ import sys
 from pathlib import Path
 
 from arli import checkpoint
-from arli.experiments.compare import machine
+from arli.checkpoint import machine
 from arli.runtime import online
 from arli.runtime.cli import RobotArgs, robot
+from arli.runtime.session import Session
 
-KEYS = ("rate_hz", "duration_s", "steps", "jitter_ms", "deadline_misses", "latency_ms", "d", "d_rl", "learner_updates_per_s",
-        "max_action_jump")
+KEYS = ("rate_hz", "duration_s", "steps", "jitter_ms", "act_latency_ms", "deadline_misses", "late_decisions", "latency_ms",
+        "d", "d_rl", "learner_updates_per_s", "max_action_jump")
 
 
 def learner_rate(run_dir: Path) -> tuple[float, float]:
@@ -57,25 +58,27 @@ def online_report(a: argparse.Namespace) -> dict:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--env", default="kinetix/l/mjc_swimmer")
-    p.add_argument("--duration-s", type=float, default=120.0)
-    p.add_argument("--rate-hz", type=float, default=50.0)
-    p.add_argument("--backbone-latency-ms", type=float, default=0.0)
-    p.add_argument("--server", default=None)
-    p.add_argument("--no-rtc", action="store_true")
-    p.add_argument("--out", default="results/runtime/summary.json")
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0].replace("\n", " "),
+                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
+    p.add_argument("--env", default="kinetix/l/mjc_swimmer", help="task the simulated robot runs (its shipped base policy)")
+    p.add_argument("--duration-s", type=float, default=120.0, help="seconds of the run after calibration")
+    p.add_argument("--rate-hz", type=float, default=50.0, help="control rate")
+    p.add_argument("--backbone-latency-ms", type=float, default=0.0, help="added to every encode: an emulated VLA backbone")
+    p.add_argument("--server", default=None, help="host:port of an `arli serve` (default: the policy in this process)")
+    p.add_argument("--no-rtc", action="store_true", help="denoise without RTC guidance")
+    p.add_argument("--out", default="runs/runtime_bench/summary.json",
+                   help="where the summary goes (the committed one is results/runtime/summary.json: pass it to replace it)")
     p.add_argument("--online-preset", default=None, help="run `arli online` with this preset: the learner trains beside")
-    p.add_argument("--method", default="arli_rtc")
-    p.add_argument("--warmup-transitions", type=int, default=100)
-    p.add_argument("--offline-steps", type=int, default=400)
-    p.add_argument("--run-dir", default="runs/runtime_bench")
+    p.add_argument("--method", default="arli_rtc", help="the online method (with --online-preset)")
+    p.add_argument("--warmup-transitions", type=int, default=100, help="the learner's warm-up (with --online-preset)")
+    p.add_argument("--offline-steps", type=int, default=400, help="the learner's offline steps (with --online-preset)")
+    p.add_argument("--run-dir", default="runs/runtime_bench/online", help="the online run's directory (replaced)")
     a = p.parse_args()
     if a.online_preset:
         report = online_report(a)
     else:
-        report = robot(RobotArgs(env=a.env, duration_s=a.duration_s, rate_hz=a.rate_hz, server=a.server, rtc=not a.no_rtc,
-                                 backbone_latency_ms=a.backbone_latency_ms))
+        report = robot(RobotArgs(session=Session(env=a.env, server=a.server, backbone_latency_ms=a.backbone_latency_ms),
+                                 duration_s=a.duration_s, rate_hz=a.rate_hz, rtc=not a.no_rtc))
         report["learner_updates_per_s"] = None  # no learner in this mode
     summary = {k: report[k] for k in KEYS} | {"machine": machine(), "command": "python " + " ".join(sys.argv)}
     summary["details"] = {k: v for k, v in report.items() if k not in KEYS}

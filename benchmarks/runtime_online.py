@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from arli import checkpoint
-from arli.experiments.compare import machine
+from arli.checkpoint import machine
 from arli.runtime import episodes, online
 
 

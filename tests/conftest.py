@@ -5,6 +5,7 @@ compiled by one test is reused by the others (every test still traces and runs i
 from __future__ import annotations
 
 import dataclasses
+import fnmatch
 import os
 import shutil
 import tempfile
@@ -20,6 +21,8 @@ _CACHE_ENV = "ARLI_TEST_COMPILATION_CACHE"
 
 
 def pytest_configure(config):
+    if not hasattr(config, "workerinput"):  # the controller (or a plain run) sees every worker's reports
+        config.pluginmanager.register(SkipGate(), "arli-skip-gate")
     if _CACHE_ENV not in os.environ:  # the controller (or a plain run) makes it; xdist workers inherit it
         os.environ[_CACHE_ENV] = tempfile.mkdtemp(prefix="arli-test-jax-cache-")
         config._arli_cache_owner = True
@@ -34,6 +37,62 @@ def pytest_configure(config):
 def pytest_unconfigure(config):
     if getattr(config, "_arli_cache_owner", False):
         shutil.rmtree(os.environ.pop(_CACHE_ENV), ignore_errors=True)
+
+
+# ---- CI: a suite that cannot go green by skipping ------------------------------------------------
+
+ALLOWED_SKIPS: dict[str, str] = {}
+"""Skips CI accepts: node-id glob (fnmatch, e.g. "tests/test_x.py::test_y[*]") -> why that skip is
+expected on the CI machine. Keep it empty: every test dependency is in the `test` extra, the
+reference levels are in `../shared/reference` (or `ARLI_REFERENCE_DIR`), and a test that cannot run
+in CI should say so here, with its reason, instead of skipping silently."""
+
+
+def in_ci() -> bool:
+    """The environment variable CI is set (to anything but "", 0, false or no): `.ci/run` sets it."""
+    return os.environ.get("CI", "").strip().lower() not in ("", "0", "false", "no")
+
+
+class SkipGate:
+    """Collects every skip (of a test or of a whole module at collection) and, under CI, turns any
+    skip not in `ALLOWED_SKIPS` into a failing exit status with the skipped tests and their reasons."""
+
+    def __init__(self):
+        self.skips: dict[str, str] = {}  # node id -> reason
+
+    @staticmethod
+    def _reason(report) -> str:
+        lr = report.longrepr
+        msg = lr[2] if isinstance(lr, tuple) and len(lr) == 3 else str(lr)
+        return msg[len("Skipped: "):] if msg.startswith("Skipped: ") else msg
+
+    def _record(self, report) -> None:
+        if report.skipped and not hasattr(report, "wasxfail"):  # an xfail is not a skip
+            self.skips.setdefault(report.nodeid or "<session>", self._reason(report))
+
+    def pytest_runtest_logreport(self, report):
+        self._record(report)
+
+    def pytest_collectreport(self, report):
+        self._record(report)
+
+    def unexpected(self) -> dict[str, str]:
+        return {n: r for n, r in self.skips.items() if not any(fnmatch.fnmatchcase(n, g) for g in ALLOWED_SKIPS)}
+
+    def pytest_sessionfinish(self, session, exitstatus):
+        if in_ci() and self.unexpected() and exitstatus in (pytest.ExitCode.OK, pytest.ExitCode.NO_TESTS_COLLECTED):
+            session.exitstatus = pytest.ExitCode.TESTS_FAILED
+
+    def pytest_terminal_summary(self, terminalreporter):
+        bad = self.unexpected()
+        if not (in_ci() and bad):
+            return
+        tr = terminalreporter
+        tr.write_sep("=", f"CI: {len(bad)} unexpected skip(s) fail this run", red=True, bold=True)
+        for nodeid, reason in sorted(bad.items()):
+            tr.write_line(f"SKIPPED {nodeid}: {reason}")
+        tr.write_line("A skip in CI hides a broken install or a missing input. Fix the cause, or list the test in "
+                      "ALLOWED_SKIPS (tests/conftest.py) with the reason it cannot run in CI.")
 
 
 @struct.dataclass

@@ -1,8 +1,8 @@
 """AlohaTransferCube: the env adapter against gym-aloha itself, render on demand, success and time-out,
 the scripted demonstrations (IK conversion) and the LeRobot-layout dataset round trip.
 
-Needs the `aloha` extra (`pip install -e '.[aloha]'`) and a headless GL (Mesa EGL); skipped without
-the extra."""
+Needs the `aloha` extra (in the `test` extra: `pip install -e '.[test]'`) and a headless GL (Mesa EGL).
+Imported plainly, not skipped: a missing or broken install is an error of the test run."""
 
 from __future__ import annotations
 
@@ -11,8 +11,9 @@ import json
 import numpy as np
 import pytest
 
-aloha = pytest.importorskip("arli.envs.aloha")  # first: it picks the headless GL before mujoco loads
-pytest.importorskip("gym_aloha")
+from arli.envs import aloha  # first: it picks the headless GL before mujoco loads
+import gym_aloha  # noqa: E402, F401
+import pyarrow  # noqa: E402, F401  (the LeRobot-layout datasets)
 
 from arli.pretrain import aloha_script  # noqa: E402
 
@@ -237,7 +238,6 @@ def test_plan_waypoints_are_validated():
 
 
 def test_dataset_round_trip(env, plan, tmp_path):
-    pytest.importorskip("pyarrow")
     from arli.pretrain import aloha_dataset as D
 
     root = tmp_path / "demos"
@@ -262,7 +262,7 @@ def test_dataset_round_trip(env, plan, tmp_path):
     stats = json.loads((root / "meta" / "stats.json").read_text())
     np.testing.assert_allclose(stats["action"]["mean"], data["action"].astype(np.float64).mean(0), rtol=1e-6)
     assert np.shape(stats["observation.images.top"]["mean"]) == (3, 1, 1)
-    pd = pytest.importorskip("pandas")
+    import pandas as pd  # kinetix-env installs it (through seaborn)
     tasks = pd.read_parquet(root / "meta" / "tasks.parquet")
     assert tasks.loc[D.TASK, "task_index"] == 0  # LeRobot looks tasks up by string index
     with pytest.raises(FileExistsError):
@@ -278,9 +278,10 @@ def test_step_clock_drives_aloha_with_an_image_policy_rendering_only_what_it_rea
 
     from arli.config import Timing
     from arli.policies import flow
-    from arli.rollout import simulate as sim
-    from arli.runtime.engine import Engine, StepClock
-    from arli.runtime.protocol import FlowBackend
+    from arli import mdp
+    from arli.policies.rtc import RTCConfig
+    from arli.drivers.host import Engine, StepClock
+    from arli.policies.protocol import FlowBackend
 
     cfg = flow.FlowPolicyConfig(obs_dim=env.view_dim, action_dim=env.action_dim, H=8, hidden=32, depth=1, context_dim=16,
                                 image_shape=env.image_shape, cnn_filters=4, cnn_layers=2, cnn_features=16)
@@ -290,7 +291,7 @@ def test_step_clock_drives_aloha_with_an_image_policy_rendering_only_what_it_rea
     render = env.render
     env.render = lambda obs: renders.append(1) or render(obs)
     try:
-        spec = sim.RolloutSpec(timing=Timing(H=8, e=4, d=2, d_rl=1), rtc=sim.RTCConfig())
+        spec = mdp.RolloutSpec(timing=Timing(H=8, e=4, d=2, d_rl=1), rtc=RTCConfig())
         clock = StepClock(env, Engine(spec, FlowBackend(flow.FlowPolicy(cfg, rngs=nnx.Rngs(0)))), jax.random.PRNGKey(0))
         outs = [clock.cycle(jax.random.PRNGKey(i)) for i in range(6)]
     finally:
@@ -321,7 +322,6 @@ def test_bc_chunks_and_image_base_policy_from_demonstrations(env, plan, tmp_path
     """Each frame starts a chunk of its episode's next H targets, the hold (its last target) past the
     end and masked out; observations are `AlohaEnv.view`'s vector; BC gives an image flow policy
     the env's engine can load."""
-    pytest.importorskip("pyarrow")
     from arli.pretrain import aloha as A
     from arli.pretrain import aloha_dataset as D
 
@@ -342,11 +342,17 @@ def test_bc_chunks_and_image_base_policy_from_demonstrations(env, plan, tmp_path
     assert meta["demo_samples"] == 19 and meta["demo_episodes"] == 2 and np.isfinite(meta["bc_loss"]).all()
 
 
-def test_pixel_finetune_smoke_on_aloha(env, plan, tmp_path):
+def test_pixel_finetune_smoke_on_aloha(env, plan, tmp_path, monkeypatch):
     """`arli finetune` on aloha/transfer_cube: the host engine's loop with pixel SAC (images of s_rl
-    stacked along channels) from an image base policy, warm-up, updates, an evaluation, a checkpoint."""
+    stacked along channels) from an image base policy, warm-up, updates, an evaluation, a checkpoint.
+    The buffer's s_rl hold the env's view (image, then joint state) of the steps each decision saw,
+    at the offsets the CNN reads them from, and training moves both CNNs (actor's and critic's)."""
     pytest.importorskip("pyarrow")
-    from arli import presets, train
+    import jax
+    from flax import nnx
+    from test_host import record_training_cycles
+
+    from arli import loop, presets, schedule, train
     from arli.agents.sac import SACConfig
     from arli.config import Timing
     from arli.policies import flow
@@ -362,13 +368,40 @@ def test_pixel_finetune_smoke_on_aloha(env, plan, tmp_path):
         sac=SACConfig(hidden=16, depth=1, num_critics=2, batch_size=8, utd=1, b_w=2.0, encoder_filters=4, encoder_layers=2,
                       encoder_features=8),
         num_envs=1, env_steps=40, warmup_transitions=4, eval_every=20, eval_episodes=1, buffer_capacity=64, seeds=(0,))
+    played = record_training_cycles(monkeypatch)
     summary = train.finetune(run, tmp_path / "run", progress=False)
+    monkeypatch.undo()
     assert summary["env_steps"] >= 40 and len(summary["curve"]) >= 2
     rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert rows[-1]["train/transitions"][0] >= 10 and np.isfinite(rows[-1]["critic/loss"][0])
     assert (tmp_path / "run" / "checkpoint.msgpack").exists()
-    agent = train.init_state(run, env, train.rollout_spec(run), np.int32(0)).agent
-    assert agent.config.image_offsets == (0, env.view_dim + 2 * 14) and agent.actor.trunk is not None
+    spec = train.rollout_spec(run)
+    start = loop.init_state(run, env, spec, np.int32(0))
+    agent = start.agent
+    offsets = agent.config.image_offsets
+    assert offsets == (0, env.view_dim + 2 * 14) and agent.actor.trunk is not None
+
+    ts, _ = train.load_run_state(tmp_path / "run", run, jax.tree_util.tree_map(lambda x: x[None], start))
+    # the buffer holds the played transitions in order, each s_rl with the env's view of s_{S_j} at
+    # the first offset and of s_{S_j + d - d_rl} (the step pi_rl decided at) at the second
+    decided = [c for c in played if c.out.transition is not None]
+    n = int(ts.buffer.size[0])
+    assert n == len(decided) == rows[-1]["train/transitions"][0] < run.buffer_capacity
+    stored = np.asarray(ts.buffer.data["obs"][0, :n])
+    pixels = int(np.prod(env.image_shape))
+    for k, c in enumerate(decided):
+        np.testing.assert_array_equal(stored[k], np.asarray(c.out.transition["obs"]))
+        for off, t in zip(offsets, (schedule.backbone_obs_step(run.timing, c.decision),
+                                    schedule.rl_obs_step(run.timing, c.decision))):
+            view = env.view(c.obs[t])
+            np.testing.assert_array_equal(stored[k, off:off + env.view_dim], view, err_msg=f"transition {k}, step {t}")
+            assert view[:pixels].std() > 0.01  # a real picture, not a blank one
+    # training moved the actor's and the critic's CNN (their first and last layers included)
+    for name in ("actor", "critic"):
+        before = jax.tree_util.tree_leaves(nnx.state(getattr(agent, name).trunk))
+        after = jax.tree_util.tree_leaves(nnx.state(getattr(ts.agent, name).trunk))
+        moved = [float(np.abs(np.asarray(b) - np.asarray(a[0])).max()) for b, a in zip(before, after)]
+        assert len(moved) >= 4 and min(moved) > 1e-5, (name, moved)
 
 
 def test_model_card_gives_each_noise_table():

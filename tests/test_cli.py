@@ -71,6 +71,10 @@ def test_compare_runs_methods_in_processes_and_on_ray(tmp_path, monkeypatch):
 
 
 def test_compare_workers_end_when_their_parent_is_killed(tmp_path):
+    """A worker whose parent is SIGKILLed ends by itself. The bound on how long that may take comes
+    from this machine's measured speed: the worker's parent-watch checks every second, and on a
+    loaded machine it wakes late by about as much as starting the pool was slow, so it gets two
+    checks plus twice the measured start-up; every timing is printed if it fails."""
     import os
     import signal
     import subprocess
@@ -78,27 +82,25 @@ def test_compare_workers_end_when_their_parent_is_killed(tmp_path):
     import textwrap
     import time
 
+    from arli import procs
+
+    period_s = 1.0  # procs.exit_with_parent's default check period, which the initializer uses
+    assert procs.exit_with_parent.__defaults__ == (period_s,)
     pid_file, script = tmp_path / "worker.pid", tmp_path / "parent.py"
     script.write_text(textwrap.dedent(f"""
         import concurrent.futures as cf, multiprocessing as mp, os, time
         from arli.experiments.compare import _exit_with_parent
 
         def work(path):
-            open(path, "w").write(str(os.getpid()))
-            time.sleep(120)
+            open(path + ".tmp", "w").write(str(os.getpid()))
+            os.replace(path + ".tmp", path)
+            time.sleep(3600)  # far past any bound: it cannot end on its own within the test
 
         if __name__ == "__main__":
             with cf.ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"), initializer=_exit_with_parent,
                                         initargs=(os.getpid(),)) as pool:
                 pool.submit(work, {str(pid_file)!r}).result()
     """))
-    parent = subprocess.Popen([sys.executable, str(script)])
-    deadline = time.time() + 60
-    while not pid_file.exists() and time.time() < deadline:
-        time.sleep(0.2)
-    worker = int(pid_file.read_text())
-    parent.send_signal(signal.SIGKILL)
-    parent.wait()
 
     def alive(pid):
         try:
@@ -108,10 +110,31 @@ def test_compare_workers_end_when_their_parent_is_killed(tmp_path):
         with open(f"/proc/{pid}/stat") as f:  # a zombie has ended
             return f.read().split()[2] != "Z"
 
-    deadline = time.time() + 15
-    while alive(worker) and time.time() < deadline:
-        time.sleep(0.2)
-    assert not alive(worker)
+    t0 = time.monotonic()
+    parent = subprocess.Popen([sys.executable, str(script)])
+    try:
+        while not pid_file.exists() and parent.poll() is None and time.monotonic() - t0 < 600:
+            time.sleep(0.05)
+        startup_s = time.monotonic() - t0  # interpreter, imports and the spawned worker's start
+        assert pid_file.exists(), f"the worker never started (parent exit code {parent.poll()}, {startup_s:.1f} s)"
+        worker = int(pid_file.read_text())
+        # the worker lives while its parent does: past two of its watch's checks, it is still there
+        time.sleep(1.5 * period_s)
+        assert alive(worker) and parent.poll() is None, "the worker ended although its parent is alive"
+    finally:
+        parent.send_signal(signal.SIGKILL)
+        parent.wait()
+    t_kill = time.monotonic()
+    bound_s = 2 * period_s + 2 * startup_s
+    while alive(worker) and time.monotonic() - t_kill < bound_s:
+        time.sleep(0.05)
+    ended_s = time.monotonic() - t_kill
+    still = alive(worker)
+    if still:
+        os.kill(worker, signal.SIGKILL)
+    assert not still, (f"the worker outlived its killed parent by {ended_s:.1f} s > bound {bound_s:.1f} s "
+                       f"(= 2 checks of {period_s:.0f} s + 2 x the measured start-up {startup_s:.1f} s)")
+    print(f"worker start-up {startup_s:.2f} s; ended {ended_s:.2f} s after its parent's SIGKILL (bound {bound_s:.1f} s)")
 
 
 def _affinity(_):

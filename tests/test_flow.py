@@ -1,4 +1,4 @@
-"""Flow-matching chunk policy: sampler, BC, save/load (DESIGN.md §3)."""
+"""Flow-matching chunk policy: sampler, BC, save/load (docs/design.md section 4)."""
 
 import os
 
@@ -114,12 +114,43 @@ def test_zero_output_layer_returns_the_noise():
     assert abs(float(loss) - 1.25) < 0.08
 
 
-def test_sample_is_deterministic_in_obs_and_w():
-    pol = _policy()
-    obs, w = jnp.ones(3), jnp.ones((4, 2))
-    a = flow.sample(pol, obs, w)
-    np.testing.assert_array_equal(a, flow.denoise(pol, pol.encode(obs), w))
-    assert not np.allclose(a, flow.sample(pol, obs, -w))
+def _hand_euler(pol, obs, w):
+    """K explicit Euler steps of the velocity net from x_0 = w at tau_k = k / K, accumulated in
+    float64 in a Python loop (in the flow's units, then mapped back to the env's)."""
+    c = pol.config
+    ctx = pol.encode(jnp.asarray(obs))
+    x = np.asarray(w, np.float64)  # the noise is in the flow's (standardised) units
+    for k in range(c.num_steps):
+        v = np.asarray(pol.velocity(ctx, jnp.asarray(x, jnp.float32), k / c.num_steps), np.float64)
+        x = x + v / c.num_steps
+    if c.action_loc is not None:
+        x = np.asarray(c.action_loc) + np.asarray(c.action_scale) * x
+    return x
+
+
+@pytest.mark.parametrize("cfg", [
+    CFG,
+    flow.FlowPolicyConfig(obs_dim=3, action_dim=2, H=4, hidden=32, depth=2, context_dim=16, num_steps=7,
+                          prediction="action", action_loc=(0.5, -2.0), action_scale=(2.0, 0.25)),
+], ids=["velocity", "action_affine"])
+def test_sample_is_deterministic_in_obs_and_w(cfg):
+    """sample(obs, w) is K Euler steps of the velocity net from w (checked against a hand-rolled loop,
+    eager and jitted), the same for the same (obs, w) and different when either changes."""
+    pol = _policy(cfg, seed=4)
+    obs = jax.random.normal(jax.random.key(5), (3,))
+    w = jax.random.normal(jax.random.key(6), (4, 2))
+    a = np.asarray(flow.sample(pol, obs, w))
+    want = _hand_euler(pol, obs, w)
+    np.testing.assert_allclose(a, want, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(jax.jit(flow.sample)(pol, obs, w), want, rtol=1e-5, atol=1e-5)
+    # the velocity net moves the chunk far from the noise: a sampler that skipped or repeated a step would not match
+    unmoved = np.asarray(w) if cfg.action_loc is None else np.asarray(cfg.action_loc) + np.asarray(cfg.action_scale) * np.asarray(w)
+    assert np.abs(want - unmoved).max() > 0.05
+    np.testing.assert_array_equal(flow.sample(pol, obs, w), a)  # deterministic: no hidden randomness
+    other_obs, other_w = np.asarray(flow.sample(pol, obs + 1.0, w)), np.asarray(flow.sample(pol, obs, -w))
+    assert np.abs(other_obs - a).max() > 1e-3 and np.abs(other_w - a).max() > 1e-3
+    np.testing.assert_allclose(other_obs, _hand_euler(pol, obs + 1.0, w), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(other_w, _hand_euler(pol, obs, -w), rtol=1e-5, atol=1e-5)
 
 
 # --- BC training --------------------------------------------------------------------------------

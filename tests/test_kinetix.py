@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -16,15 +17,17 @@ from arli.envs.kinetix import KinetixConfig, _load, available_levels, make_kinet
 from arli.envs.toy import ToyEnv
 from arli.pretrain import demos, ppo
 
-RTC_LEVELS = os.environ.get("ARLI_RTC_LEVELS", "/work/shared/reference/kinetix_levels_rtc")
+# the project's reference material: `../shared/reference` beside the repository, or ARLI_REFERENCE_DIR
+REFERENCE_DIR = Path(os.environ.get("ARLI_REFERENCE_DIR") or Path(__file__).resolve().parents[1].parent / "shared" / "reference")
+RTC_LEVELS = REFERENCE_DIR / "kinetix_levels_rtc"
 
 
 @pytest.mark.parametrize("level", ["l/mjc_swimmer", "l/mjc_walker", "l/car_launch", "rtc:car_launch.json"])
 def test_levels_load_with_protocol_shapes(level):
     if level.startswith("rtc:"):
-        level = os.path.join(RTC_LEVELS, level[4:])
-        if not os.path.exists(level):
-            pytest.skip(f"RTC level copies not found at {RTC_LEVELS}")
+        level = str(RTC_LEVELS / level[4:])
+        if not os.path.exists(level):  # under CI this skip fails the run (tests/conftest.py)
+            pytest.skip(f"RTC level copies not found at {RTC_LEVELS} (set ARLI_REFERENCE_DIR to the reference folder)")
     env = make_kinetix(KinetixConfig(level=level))
     assert (env.obs_dim, env.action_dim, env.max_steps) == (679, 6, 256)
     state, obs = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
@@ -177,14 +180,118 @@ def test_ppo_same_seed_same_numbers():
     assert h1["train/policy_loss"] == h2["train/policy_loss"] and h1["train/value_loss"] == h2["train/value_loss"]
 
 
+def _mlp_layers(net) -> list[tuple[jax.Array, jax.Array]]:
+    return [(jnp.array(l.kernel[...]), jnp.array(l.bias[...])) for l in [*net.hidden_layers, net.out]]
+
+
+def _mlp(layers, x):
+    for W, b in layers[:-1]:
+        x = jnp.tanh(x @ W + b)
+    W, b = layers[-1]
+    return x @ W + b
+
+
 @pytest.mark.slow
 def test_ppo_kinetix_tiny_run():
+    """One PPO iteration on Kinetix (8 envs x 16 steps, two 8-step episodes each, ending on time-outs)
+    against a hand computation: the rollout with the documented keys, the truncated episodes
+    bootstrapped with V of the real last observation, GAE by a loop, the clipped PPO loss on the one
+    minibatch, and Adam's first step from a fresh state, which is `-lr g / (|g| + eps)` of the
+    gradient `g` after clipping its global norm to `max_grad_norm`. The clip is set so low that most
+    of `g` lies below Adam's eps (1e-5): the step is then about linear in the gradient and shows the
+    size of every loss term (the entropy bonus, the value coefficient, the clip), not only the sign
+    of each gradient entry, which is all Adam's first step shows of gradients far above eps."""
     env = make_kinetix(KinetixConfig(dense_reward=True, max_steps=8))  # episodes end within the rollout
-    model, hist = ppo.train_ppo(env, _tiny_ppo(), seed=0, progress=False)
-    assert hist["env_steps"] == [128, 256]
+    # one iteration, one epoch, one minibatch; the gradient clipped to a global norm of 1e-3
+    cfg = _tiny_ppo(num_minibatches=1, total_timesteps=128, max_grad_norm=1e-3)
+    N, T, A = cfg.num_envs, cfg.num_steps, env.action_dim
+    init = ppo.ActorCritic(env.obs_dim, A, cfg, rngs=nnx.Rngs(7))
+    # a non-zero actor head (the default starts at zero), so that the policy gradient reaches every actor layer
+    init.actor.out.kernel[...] = 0.05 * jax.random.normal(jax.random.key(1), init.actor.out.kernel[...].shape)
+    init.log_std[...] = jnp.full((A,), -0.5)
+    p0 = {"actor": _mlp_layers(init.actor), "critic": _mlp_layers(init.critic), "log_std": jnp.array(init.log_std[...])}
+    model, hist = ppo.train_ppo(env, cfg, seed=0, progress=False, init=init)
+    assert hist["env_steps"] == [128]
     for k, vals in hist.items():
         assert all(math.isfinite(v) for v in vals), (k, vals)
-    assert hist["train/episodes"] == [16.0, 16.0]
+
+    # the rollout by hand: train_ppo's keys are PRNGKey(seed) folded with 1 (resets) and 2 (the
+    # iteration's key, split into (next, action noise, env step, reset) every step)
+    assert (env.action_low, env.action_high) == (-1.0, 1.0)
+    step, reset = jax.jit(jax.vmap(env.step)), jax.jit(jax.vmap(env.reset))
+    actor, critic = jax.jit(_mlp), jax.jit(lambda layers, x: _mlp(layers, x)[..., 0])
+    root = jax.random.PRNGKey(0)
+    state, obs = reset(jax.random.split(jax.random.fold_in(root, 1), N))
+    rng = jax.random.fold_in(root, 2)
+    std = np.exp(np.asarray(p0["log_std"]))
+    rows, ep_ret, finished = [], np.zeros(N), []
+    for t in range(T):
+        rng, k_act, k_step, k_reset = jax.random.split(rng, 4)
+        mean = np.asarray(actor(p0["actor"], obs))
+        raw = mean + std * np.asarray(jax.random.normal(k_act, (N, A)))
+        state, next_obs, reward, done, info = step(state, jnp.asarray(np.clip(raw, -1.0, 1.0), jnp.float32),
+                                                   jax.random.split(k_step, N))
+        reward, done = np.asarray(reward, np.float64), np.asarray(done)
+        assert bool(np.all(done == (t % 8 == 7))) and bool(np.all(np.asarray(info["truncated"]) == done)), t
+        rows.append(dict(obs=np.asarray(obs), raw=raw, value=np.asarray(critic(p0["critic"], obs)), reward=reward,
+                         next_value=np.asarray(critic(p0["critic"], next_obs)), done=done))
+        ep_ret += reward
+        finished += list(ep_ret[done])
+        ep_ret[done] = 0.0
+        reset_state, reset_obs = reset(jax.random.split(k_reset, N))
+        state = jax.tree_util.tree_map(lambda r, s: jnp.where(done.reshape((N,) + (1,) * (s.ndim - 1)), r, s),
+                                       reset_state, state)
+        obs = jnp.where(done[:, None], reset_obs, next_obs)
+    # GAE; every episode ends on a time-out, which bootstraps (no terminal) but cuts the trace
+    adv, a = np.zeros((T, N)), np.zeros(N)
+    for t in reversed(range(T)):
+        r = rows[t]
+        a = r["reward"] + cfg.gamma * r["next_value"] - r["value"] + cfg.gamma * cfg.gae_lambda * (1 - r["done"]) * a
+        adv[t] = a
+    flat = lambda k: np.concatenate([r[k] for r in rows])
+    ob, raw, v_old = flat("obs"), flat("raw"), flat("value")
+    adv = adv.reshape(-1)
+    ret = adv + v_old
+    logp = lambda x, mu, ls: jnp.sum(-0.5 * ((x - mu) / jnp.exp(ls)) ** 2 - ls - 0.5 * np.log(2 * np.pi), -1)
+    logp_old = logp(raw, actor(p0["actor"], ob), p0["log_std"])
+    adv_n = (adv - adv.mean()) / (adv.std() + 1e-8)
+
+    def loss(p):
+        ratio = jnp.exp(logp(raw, _mlp(p["actor"], ob), p["log_std"]) - logp_old)
+        pg = -jnp.mean(jnp.minimum(ratio * adv_n, jnp.clip(ratio, 1 - cfg.clip, 1 + cfg.clip) * adv_n))
+        v = _mlp(p["critic"], ob)[:, 0]
+        v_clip = v_old + jnp.clip(v - v_old, -cfg.clip, cfg.clip)
+        v_loss = 0.5 * jnp.mean(jnp.maximum((v - ret) ** 2, (v_clip - ret) ** 2))
+        entropy = jnp.sum(p["log_std"] + 0.5 * np.log(2 * np.pi * np.e))
+        return pg + cfg.vf_coef * v_loss - cfg.ent_coef * entropy, (pg, v_loss, entropy)
+
+    grads, (pg, v_loss, entropy) = jax.grad(loss, has_aux=True)(p0)
+    gnorm = float(np.sqrt(sum(np.sum(np.square(g)) for g in jax.tree_util.tree_leaves(grads))))
+    assert gnorm > cfg.max_grad_norm  # the clip is exercised
+    scale = cfg.max_grad_norm / gnorm
+    want = jax.tree_util.tree_map(lambda x, g: x - cfg.lr * (scale * g) / (np.abs(scale * g) + 1e-5), p0, grads)
+    got = {"actor": _mlp_layers(model.actor), "critic": _mlp_layers(model.critic), "log_std": model.log_std[...]}
+    leaves = lambda t: [np.asarray(x, np.float64) for x in jax.tree_util.tree_leaves(t)]
+    scaled = np.concatenate([np.abs(scale * np.asarray(g)).ravel() for g in jax.tree_util.tree_leaves(grads)])
+    assert np.median(scaled) < 0.1 * 1e-5, np.median(scaled)  # most of the step is linear in the gradient
+    # each parameter's step (up to lr), to within 0.1% of the largest step (float32 sums in another order)
+    steps = [(g - x, w - x) for w, g, x in zip(leaves(want), leaves(got), leaves(p0))]
+    tol = 1e-3 * max(np.abs(w).max() for _, w in steps)
+    for path, (got_step, want_step) in zip(jax.tree_util.tree_leaves_with_path(want), steps):
+        np.testing.assert_allclose(got_step, want_step, rtol=1e-2, atol=tol, err_msg=jax.tree_util.keystr(path[0]))
+    for i, layer in enumerate(got["actor"]):  # the policy gradient reached every actor layer
+        assert np.abs(np.asarray(layer[0]) - np.asarray(p0["actor"][i][0])).max() > 10 * tol, i
+    # the iteration's statistics (taken before the update: ratio 1, so no clipping and no KL yet)
+    assert hist["train/episodes"] == [2.0 * N] and len(finished) == 2 * N
+    assert hist["train/episode_length"] == [8.0] and hist["train/solve_rate"] == [0.0]
+    np.testing.assert_allclose(hist["train/episode_return"], [np.mean(finished)], rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(hist["train/reward_per_step"], [flat("reward").mean()], rtol=1e-4, atol=1e-7)
+    np.testing.assert_allclose(hist["train/value_loss"], [float(v_loss)], rtol=1e-4)
+    np.testing.assert_allclose(hist["train/entropy"], [float(entropy)], rtol=1e-5)
+    np.testing.assert_allclose(hist["train/policy_loss"], [float(pg)], atol=1e-5)
+    assert hist["train/approx_kl"] == [0.0] or abs(hist["train/approx_kl"][0]) < 1e-6
+    assert hist["train/clip_frac"] == [0.0]
+    np.testing.assert_allclose(hist["train/std"], [np.exp(np.asarray(got["log_std"])).mean()], rtol=1e-6)
     res = ppo.evaluate(make_kinetix(KinetixConfig(max_steps=8)), model, num_envs=4)
     assert res["eval/episodes"] == 4 and res["eval/solve_rate"] == 0.0  # no swimmer reaches its goal in 8 steps
 

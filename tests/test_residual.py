@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import jax
 import jax.numpy as jnp
@@ -14,13 +15,14 @@ from arli.agents import residual, sac
 from arli.agents.dsrl import NoiseConfig
 from arli.config import Timing
 from arli.data import replay
-from arli.rollout import simulate as sim
+from arli import mdp
+from arli.drivers import simulate as sim
 from conftest import TraceEnv, identity_policy
 
 
 def test_residual_cycle_executes_base_plus_residual():
     env = TraceEnv(max_steps=30, action_dim=2)
-    spec = sim.RolloutSpec(timing=Timing(8, 4, 4, 1), noise=NoiseConfig("full"), residual=True, gamma=0.99)
+    spec = mdp.RolloutSpec(timing=Timing(8, 4, 4, 1), noise=NoiseConfig("full"), residual=True, gamma=0.99)
     policy = identity_policy(1, 2, 8)
     cfg = dataclasses.replace(residual.PAPER_KINETIX_RESIDUAL_SAC, hidden=8, depth=1, num_critics=2)
     agent = sac.create(jax.random.PRNGKey(0), cfg, spec.rl_state_dim(1, 2), spec.w_dim(2))
@@ -111,3 +113,29 @@ def test_residual_method_trains(tmp_path):
     assert trained and all(v == 1.0 for r in trained for v in r["actor/temperature"])  # one value per seed
     assert all(v == 0.0 for r in trained for v in r["actor/entropy"])
     assert any(v > 0 for r in trained for v in r["actor/grad_norm"])
+
+    # one transition per executed step after an episode's first decision (its prologue's held steps
+    # have no edit): counted from the schedule and the toy's fixed episode length, per environment
+    from arli import loop, schedule
+    from arli.envs.toy import ToyEnv
+
+    T, n_envs, b_w = cfg.timing, cfg.num_envs, cfg.residual_sac.b_w
+    prologue, L, episode = schedule.decision_step(T, 0), T.cycle_length, ToyEnv().fall_steps
+    cycles = math.ceil(cfg.warmup_transitions / (n_envs * L)) + rows[-1]["iteration"]  # warm-up, then one per iteration
+    steps = transitions = t = 0
+    for _ in range(cycles):
+        if t == 0:
+            t, steps = prologue, steps + prologue
+        k = min(L, episode - t)
+        t, steps, transitions = t + k, steps + k, transitions + k
+        t = 0 if t == episode else t
+    assert rows[-1]["env_steps"] == [n_envs * steps] and rows[-1]["train/transitions"] == [n_envs * transitions]
+    env, spec, _ = train.setup(cfg)
+    template = jax.vmap(lambda s: loop.init_state(cfg, env, spec, s))(np.asarray(cfg.seeds))
+    ts, _ = train.load_run_state(tmp_path / "res", cfg, template)
+    n = int(ts.buffer.size[0])
+    assert n == n_envs * transitions < cfg.buffer_capacity
+    # every edit the buffer holds (the warm-up's and pi_rl's, exploration noise included) is within +-b_w
+    edits = np.asarray(ts.buffer.data["actions"][0, :n])
+    assert edits.shape == (n, env.action_dim) and np.abs(edits).max() <= b_w + 1e-6
+    assert np.abs(edits).max() > 0.5 * b_w and (np.abs(edits[-n_envs * L:]) > 0).any()

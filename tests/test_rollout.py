@@ -12,7 +12,10 @@ import pytest
 from arli import schedule
 from arli.agents.dsrl import NoiseConfig
 from arli.config import ConfigError, Timing
-from arli.rollout import simulate as sim
+from arli import mdp
+from arli.policies import rtc
+from arli.policies.rtc import RTCConfig
+from arli.drivers import simulate as sim
 from conftest import TraceEnv, identity_policy
 
 
@@ -36,7 +39,7 @@ def run_episode(env, spec, n_cycles, seed=0):
 )
 def test_executed_actions_follow_the_schedule(timing):
     env = TraceEnv(max_steps=30, action_dim=2)
-    spec = sim.RolloutSpec(timing=timing, rl_state="full", noise=NoiseConfig("full"))
+    spec = mdp.RolloutSpec(timing=timing, rl_state="full", noise=NoiseConfig("full"))
     n_cycles = 30 // timing.cycle_length + 2
     carry, outs = run_episode(env, spec, n_cycles)
     log = np.asarray(carry.env_state.log)
@@ -65,30 +68,73 @@ def test_executed_actions_follow_the_schedule(timing):
             np.testing.assert_allclose(trans["discounts"], spec.gamma ** steps, rtol=1e-6)
 
 
+def _record_denoise(monkeypatch) -> list[dict]:
+    """Record, at every run of a compiled cycle, what `flow.denoise` is handed (the RTC guidance) and
+    what it returns (the chunk), through `jax.debug.callback`; the real sampler still runs."""
+    seen: list[dict] = []
+    real = sim.flow.denoise
+
+    def recording(policy, context, w, guidance=None):
+        chunk = real(policy, context, w, guidance)
+        if guidance is None:
+            def put(c):
+                seen.append(dict(chunk=np.asarray(c), target=None, weights=None, beta=None))
+            jax.debug.callback(put, chunk)
+        else:
+            def put(c, y, wt, beta=guidance.beta):
+                seen.append(dict(chunk=np.asarray(c), target=np.asarray(y), weights=np.asarray(wt), beta=beta))
+            jax.debug.callback(put, chunk, guidance.target, guidance.weights)
+        return chunk
+
+    monkeypatch.setattr(sim.flow, "denoise", recording)
+    return seen
+
+
 @pytest.mark.parametrize(
     "timing", [Timing(8, 4, 4, 1), Timing(8, 4, 2, 1), Timing(8, 4, 2, 1, first_chunk="zero_latency"),
                Timing(16, 8, 5, 5)],  # RTC needs async execution
 )
-def test_rtc_target_and_weights_follow_the_schedule(timing):
+def test_rtc_target_and_weights_follow_the_schedule(timing, monkeypatch):
     """The committed buffer a cycle hands to the next decision is RTC's target (weights: prefix x
-    validity), position by position as `arli.schedule.rtc_target` says, at an episode start and in
-    steady state."""
+    validity x rtc_scale), position by position as `arli.schedule.rtc_target` says, at an episode
+    start and in steady state: checked in the carry and in what `flow.denoise` actually receives,
+    guided (rtc_scale 1) and unguided (rtc_scale 0, the chunk is then exactly w) by one program."""
     env = TraceEnv(max_steps=40, action_dim=2)
-    spec = sim.RolloutSpec(timing=timing, rl_state="full", noise=NoiseConfig("full"))
+    rtc_cfg = RTCConfig()
+    spec = mdp.RolloutSpec(timing=timing, rl_state="full", noise=NoiseConfig("full"), rtc=rtc_cfg)
     policy = identity_policy(env.obs_dim, env.action_dim, timing.H)
-    carry = sim.init_carry(env, spec, jax.random.PRNGKey(0))
-    cycle = jax.jit(lambda p, c, k: sim.run_cycle(env, spec, p, None, "warmup", c, k, auto_reset=False))
-    chunks = []
-    for j in range(6):
-        target = schedule.rtc_target(timing, j)
-        np.testing.assert_array_equal(np.asarray(carry.committed_valid), [x is not None for x in target],
-                                      err_msg=f"chunk {j}: which positions carry a target")
-        for i, src in enumerate(target):
-            if src is not None:
-                want = np.full(2, -5.0) if src.kind == "hold" else chunks[src.chunk][src.index]
-                np.testing.assert_array_equal(np.asarray(carry.committed[i]), want, err_msg=f"chunk {j} position {i}")
-        carry, trans, _, _ = cycle(policy, carry, jax.random.PRNGKey(10 + j))
-        chunks.append(np.asarray(trans["actions"]).reshape(timing.H, 2))
+    seen = _record_denoise(monkeypatch)
+    cycle = jax.jit(lambda p, c, k, s: sim.run_cycle(env, spec, p, None, "warmup", c, k, auto_reset=False, rtc_scale=s))
+    prefix = np.asarray(rtc.prefix_weights(timing.H, timing.d, timing.e, rtc_cfg.schedule, rtc_cfg.end))
+    assert 0 < prefix.sum() < timing.H
+    for scale in (1.0, 0.0):
+        carry = sim.init_carry(env, spec, jax.random.PRNGKey(0))
+        chunks = []
+        for j in range(6):
+            target = schedule.rtc_target(timing, j)
+            valid = np.asarray([x is not None for x in target])
+            np.testing.assert_array_equal(np.asarray(carry.committed_valid), valid,
+                                          err_msg=f"chunk {j}: which positions carry a target")
+            want = np.zeros((timing.H, 2), np.float32)
+            for i, src in enumerate(target):
+                if src is not None:
+                    want[i] = np.full(2, -5.0) if src.kind == "hold" else chunks[src.chunk][src.index]
+                    np.testing.assert_array_equal(np.asarray(carry.committed[i]), want[i], err_msg=f"chunk {j} position {i}")
+            n = len(seen)
+            carry, trans, _, _ = cycle(policy, carry, jax.random.PRNGKey(10 + j), scale)
+            jax.effects_barrier()
+            assert len(seen) == n + 1, f"chunk {j}: denoise ran {len(seen) - n} times"
+            got = seen[-1]
+            assert got["weights"] is not None and got["beta"] == rtc_cfg.beta, f"chunk {j}: denoise got no RTC guidance"
+            msg = f"rtc_scale {scale}, chunk {j}"
+            np.testing.assert_allclose(got["weights"], prefix * valid * scale, rtol=1e-6, atol=0, err_msg=f"{msg}: weights")
+            np.testing.assert_array_equal(got["target"][valid], want[valid], err_msg=f"{msg}: target")
+            w = np.asarray(trans["actions"]).reshape(timing.H, 2)
+            if scale == 0.0 or not valid.any():  # no correction: the identity policy's chunk is w itself
+                np.testing.assert_array_equal(got["chunk"], w, err_msg=f"{msg}: an unguided chunk is w")
+            else:  # guided towards the target: the chunk moved off w
+                assert not np.allclose(got["chunk"], w), f"{msg}: the guidance changed nothing"
+            chunks.append(got["chunk"])
 
 
 @pytest.mark.parametrize("residual", [False, True])
@@ -97,7 +143,7 @@ def test_failure_terminal_absorbs_at_the_value_of_never_succeeding(residual):
     of -1 forever, -1 / (1 - discount); the transitions before it are -1 with mask 1."""
     timing = Timing(8, 4, 4, 1)
     env = TraceEnv(max_steps=30, action_dim=2, fail_step=13)  # the 13th action fails: step 12, cycle 2
-    spec = sim.RolloutSpec(timing=timing, noise=NoiseConfig("full"), gamma=0.9, residual=residual)
+    spec = mdp.RolloutSpec(timing=timing, noise=NoiseConfig("full"), gamma=0.9, residual=residual)
     policy = identity_policy(1, 2, 8)
     agent = None
     if residual:
@@ -129,7 +175,7 @@ def test_an_episode_that_ends_mid_cycle_restarts_with_the_hold_prologue():
     frozen for the rest of the cycle, and the next episode holds for d - d_rl steps first."""
     timing = Timing(8, 4, 4, 1)
     env = TraceEnv(max_steps=30, action_dim=2, success_step=6)
-    spec = sim.RolloutSpec(timing=timing, noise=NoiseConfig("full"))
+    spec = mdp.RolloutSpec(timing=timing, noise=NoiseConfig("full"))
     policy = identity_policy(1, 2, 8)
     carry = sim.init_carry(env, spec, jax.random.PRNGKey(1))
     cyc = jax.jit(lambda c, k, r: sim.run_cycle(env, spec, policy, None, "warmup", c, k, auto_reset=r), static_argnums=2)
@@ -149,14 +195,14 @@ def test_an_episode_that_ends_mid_cycle_restarts_with_the_hold_prologue():
 
 def test_rl_state_variants_have_documented_sizes():
     t = Timing(8, 4, 4, 1)
-    sizes = {v: sim.RolloutSpec(timing=t, rl_state=v).rl_state_dim(10, 3) for v in ("naive", "actions", "state", "full")}
+    sizes = {v: mdp.RolloutSpec(timing=t, rl_state=v).rl_state_dim(10, 3) for v in ("naive", "actions", "state", "full")}
     assert sizes == {"naive": 10, "actions": 22, "state": 20, "full": 32}
 
 
 def test_success_transition_absorbs_and_episode_restarts_with_hold():
     env = TraceEnv(max_steps=50, action_dim=1, success_step=9)
     timing = Timing(8, 4, 4, 1)
-    spec = sim.RolloutSpec(timing=timing, rl_state="full", noise=NoiseConfig("full"))
+    spec = mdp.RolloutSpec(timing=timing, rl_state="full", noise=NoiseConfig("full"))
     policy = identity_policy(1, 1, 8)
     carry = sim.init_carry(env, spec, jax.random.PRNGKey(0))
     cycle = jax.jit(lambda p, c, k: sim.run_cycle(env, spec, p, None, "warmup", c, k))
@@ -177,7 +223,7 @@ def test_success_transition_absorbs_and_episode_restarts_with_hold():
 
 def test_timeout_bootstraps():
     env = TraceEnv(max_steps=10, action_dim=1)
-    spec = sim.RolloutSpec(timing=Timing(8, 4, 4, 1), noise=NoiseConfig("full"))
+    spec = mdp.RolloutSpec(timing=Timing(8, 4, 4, 1), noise=NoiseConfig("full"))
     _, outs = run_episode(env, spec, 3)
     last = outs[1][0]  # decision at 7, cycle covers steps 7..10 -> time-out at step 10
     assert outs[1][2]["episodes"] and last["masks"] == 1.0 and last["rewards"] == -1.0
@@ -203,14 +249,14 @@ def test_rtc_guidance_pulls_chunk_prefix_to_target():
 
 def test_invalid_specs_raise():
     with pytest.raises(ConfigError, match="RTC"):
-        sim.RolloutSpec(timing=Timing(8, 4, 4, 1, mode="sync"), rtc=sim.RTCConfig())
+        mdp.RolloutSpec(timing=Timing(8, 4, 4, 1, mode="sync"), rtc=RTCConfig())
     with pytest.raises(ConfigError, match="rl_state"):
-        sim.RolloutSpec(rl_state="bogus")
+        mdp.RolloutSpec(rl_state="bogus")
 
 
 def test_evaluate_counts_each_episode_once():
     env = TraceEnv(max_steps=12, action_dim=1, success_step=6)
-    spec = sim.RolloutSpec(timing=Timing(8, 4, 4, 1), noise=NoiseConfig("full"))
+    spec = mdp.RolloutSpec(timing=Timing(8, 4, 4, 1), noise=NoiseConfig("full"))
     policy = identity_policy(1, 1, 8)
     rate = jax.jit(lambda p, k: sim.evaluate(env, spec, p, None, "base", k, 5))(policy, jax.random.PRNGKey(0))
     assert float(rate) == 1.0
@@ -227,7 +273,7 @@ def test_a_cycle_whose_start_is_known_at_trace_time_equals_the_dynamic_cycle(tim
     """`starting=True` on a fresh episode and `starting=False` on one past its first cycle give the
     same carry, transition and stats as reading `carry.start` (the evaluation's two plans)."""
     env = TraceEnv(max_steps=40, action_dim=2)
-    spec = sim.RolloutSpec(timing=timing, rl_state="full", noise=NoiseConfig("full"))
+    spec = mdp.RolloutSpec(timing=timing, rl_state="full", noise=NoiseConfig("full"))
     policy = identity_policy(env.obs_dim, env.action_dim, timing.H)
     carry = sim.init_carry(env, spec, jax.random.PRNGKey(0))
     for j, starting in enumerate([True, False, False]):
@@ -261,7 +307,7 @@ def test_rl_features_prune_what_pi_rl_sees_but_not_the_base_policy():
 
     timing = Timing(8, 4, 4, 1)
     env = PaddedTrace(max_steps=30)
-    spec = sim.RolloutSpec(timing=timing, rl_state="full", noise=NoiseConfig("full"), rl_features=(1, 3))
+    spec = mdp.RolloutSpec(timing=timing, rl_state="full", noise=NoiseConfig("full"), rl_features=(1, 3))
     assert spec.rl_state_dim(4, 2) == 2 + 4 * 2 + 2
     _, outs = run_episode(env, spec, 5)
     for j, (trans, _, _) in enumerate(outs[:4]):
@@ -271,5 +317,5 @@ def test_rl_features_prune_what_pi_rl_sees_but_not_the_base_policy():
         np.testing.assert_array_equal(s_rl[:2], [b, 2 * b])
         np.testing.assert_array_equal(s_rl[-2:], [r, 2 * r])
     with pytest.raises(ConfigError, match="rl_features"):
-        sim.RolloutSpec(rl_features=(0, 4)).rl_state_dim(4, 2)
-    assert sim.RolloutSpec(residual=True, rl_features=(1,)).rl_state_dim(4, 2) == 3
+        mdp.RolloutSpec(rl_features=(0, 4)).rl_state_dim(4, 2)
+    assert mdp.RolloutSpec(residual=True, rl_features=(1,)).rl_state_dim(4, 2) == 3

@@ -1,4 +1,4 @@
-"""RTC prefix weights, guidance weight and guided velocity (DESIGN.md §4)."""
+"""RTC prefix weights, guidance weight and guided velocity (docs/design.md section 4)."""
 
 import jax
 import jax.numpy as jnp

@@ -1,4 +1,4 @@
-"""The host engine's step clock reproduces the jitted simulator (DESIGN.md section 8): same keys,
+"""The host engine's step clock reproduces the jitted simulator (docs/design.md section 5): same keys,
 same executed actions, same latent transitions, on TraceEnv and on a Kinetix level."""
 
 from __future__ import annotations
@@ -20,9 +20,11 @@ from arli.config import ConfigError, Timing
 from arli.envs import registry
 from arli.envs.base import Env, Wrapper
 from arli.policies import flow
-from arli.rollout import simulate as sim
-from arli.runtime import engine as E
-from arli.runtime.protocol import FlowBackend
+from arli import mdp
+from arli.policies.rtc import RTCConfig
+from arli.drivers import simulate as sim
+from arli.drivers import host as E
+from arli.policies.protocol import FlowBackend
 from conftest import TraceEnv, identity_policy
 
 
@@ -108,10 +110,10 @@ def test_step_clock_matches_simulator_on_trace_env(timing, env, noise):
     """Same keys, same transitions and executed actions, with RTC on and off (async), across a
     time-out, a success mid-cycle or a failure inside the hold prologue."""
     policy = small_policy(1, 2, timing.H)
-    spec = sim.RolloutSpec(timing=timing, noise=NoiseConfig(noise), gamma=0.9)
+    spec = mdp.RolloutSpec(timing=timing, noise=NoiseConfig(noise), gamma=0.9)
     variants = [(spec, spec, 1.0)]
     if timing.mode == "async":  # one simulator program with RTC: guided (scale 1) and plain (scale 0)
-        guided = dataclasses.replace(spec, rtc=sim.RTCConfig())
+        guided = dataclasses.replace(spec, rtc=RTCConfig())
         variants = [(guided, guided, 1.0), (spec, guided, 0.0)]
     for engine_spec, sim_spec, scale in variants:
         outs = compare(env, engine_spec, policy, 10, sim_spec=sim_spec, rtc_scale=scale)
@@ -124,31 +126,58 @@ def test_step_clock_matches_simulator_with_a_sac_agent_and_summed_reward():
     """pi_rl sampling from a (random) SAC agent, reward summed over the chunk, rl_state 'actions'."""
     timing = Timing(8, 4, 3, 1)
     env = TraceEnv(max_steps=25, success_step=14)
-    spec = sim.RolloutSpec(timing=timing, rl_state="actions", rtc=sim.RTCConfig(), reward="sum")
+    spec = mdp.RolloutSpec(timing=timing, rl_state="actions", rtc=RTCConfig(), reward="sum")
     agent = sac.create(jax.random.PRNGKey(3), sac.SACConfig(hidden=16, depth=1, num_critics=2), spec.rl_state_dim(1, 2),
                        spec.w_dim(2))
     outs = compare(env, spec, small_policy(1, 2, 8), 8, agent=agent, act_mode="policy")
     assert sum(float(o.transition["rewards"]) for o in outs if o.transition) > 0  # the success reward is counted
 
 
+class RecordingBackend(FlowBackend):
+    """The flow backend, keeping every chunk its `denoise` returned (in call order)."""
+
+    def __init__(self, policy):
+        super().__init__(policy)
+        self.chunks: list[np.ndarray] = []
+
+    def denoise(self, context, w, guidance=None):
+        chunk = super().denoise(context, w, guidance)
+        self.chunks.append(np.array(chunk))
+        return chunk
+
+
 def test_step_clock_plays_what_the_schedule_says():
-    """Each tick's source is `schedule.source_at`, with the hold prologue and A_j[d : d+e] in steady state."""
+    """Each tick's source is `schedule.source_at`, with the hold prologue and A_j[d : d+e] in steady
+    state, and the action played is that source's value: the hold, or entry `index` of the chunk
+    `denoise` returned for decision `chunk`."""
     timing = Timing(8, 4, 4, 1)
     env = TraceEnv(max_steps=40)
-    clock = E.StepClock(env, E.Engine(sim.RolloutSpec(timing=timing), FlowBackend(identity_policy(1, 2, 8))), jax.random.PRNGKey(0))
+    backend = RecordingBackend(identity_policy(1, 2, 8))
+    spec = mdp.RolloutSpec(timing=timing, noise=NoiseConfig("full"))  # full noise: every chunk entry differs
+    clock = E.StepClock(env, E.Engine(spec, backend), jax.random.PRNGKey(0))
     played = [p for k in range(4) for p in clock.cycle(jax.random.PRNGKey(k)).executed]
     assert [str(p.source) for p in played] == schedule.table(timing, len(played))
     assert [str(p.source) for p in played[:9]] == ["hold"] * 4 + ["A0[4]", "A0[5]", "A0[6]", "A0[7]", "A1[4]"]
-    np.testing.assert_array_equal(np.stack([p.action for p in played[:4]]), np.full((4, 2), -5.0))
     assert all(p.how == "committed" for p in played)
+    # one episode (40 steps), one denoise per decision: chunk j is the j-th chunk returned
+    chunks = backend.chunks
+    assert len(chunks) == 4 and all(np.all(np.abs(c) < 5) for c in chunks)  # none equals the hold (-5)
+    assert len({row.tobytes() for c in chunks for row in c}) == 4 * 8  # distinct entries: a wrong chunk or index shows
+    for p in played:
+        src = p.source
+        want = np.full(2, -5.0, np.float32) if src.kind == "hold" else chunks[src.chunk][src.index]
+        np.testing.assert_array_equal(p.action, want, err_msg=f"step {p.t}: expected {src}")
+    # what the env executed is what was played
+    log = np.asarray(clock.state.log)
+    np.testing.assert_array_equal(log[: len(played)], np.stack([p.action for p in played]))
 
 
 def test_engine_refuses_what_it_cannot_run():
     be = FlowBackend(identity_policy(1, 2, 8))
     with pytest.raises(ConfigError, match="H=8"):
-        E.Engine(sim.RolloutSpec(timing=Timing(16, 8, 4, 1)), be)
+        E.Engine(mdp.RolloutSpec(timing=Timing(16, 8, 4, 1)), be)
     with pytest.raises(ConfigError, match="trained agent"):
-        E.Engine(sim.RolloutSpec(), be, act_mode="policy")
+        E.Engine(mdp.RolloutSpec(), be, act_mode="policy")
 
 
 @pytest.mark.slow

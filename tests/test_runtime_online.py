@@ -261,19 +261,51 @@ def _episodes(run_dir):
     return [E.read(p) for p in E.list_episodes(run_dir)]
 
 
+def _learner_start_s(run_dir) -> float:
+    """Seconds a debug_toy learner takes here and now from its spawn to ready (imports and its
+    compilation, at its default nice 10): how fast this machine runs a learner at the moment. It
+    also fills the test session's compilation cache for the session's own learner."""
+    handle = LocalLearner(online.get_preset("debug_toy").learner, run_dir, max_restarts=0)
+    t0 = time.monotonic()
+    handle.start(12, 1)  # ARLI's s_rl (4 + d 4 x 1 + 4) and w (1, repeated noise) on the toy task
+    try:
+        handle.wait_ready(600)
+        return time.monotonic() - t0
+    finally:
+        handle.stop()
+
+
+def _learner_timeline(run) -> str:
+    """The learner's logged rows (seconds after the first, phase, gradient steps, transitions)."""
+    path = run / "learner" / "metrics.jsonl"
+    rows = [json.loads(x) for x in path.read_text().splitlines()] if path.exists() else []
+    return "; ".join(f"{r['time'] - rows[0]['time']:.1f}s {r['learner/phase']} {r['learner/gradient_steps']} steps "
+                     f"{r['learner/transitions']} tr" for r in rows)
+
+
 @pytest.mark.slow
 def test_arli_online_end_to_end_records_episodes_trains_syncs_and_resumes(tmp_path, capsys):
+    """The session lengths scale with the measured learner start-up: a learner at nice 10 must get
+    past its warm-up (16 transitions) and 20 offline steps into the online phase within the first
+    session, which on an unloaded machine takes a few seconds of the 12 s; on a loaded one the
+    learner runs slower by about as much as its start-up did (measured beside busy processes on both
+    cores: the online phase began 24 s into a learner whose start-up took over 60 s), so the session
+    lasts 1.5 start-ups when that is longer (timings printed on failure)."""
+    start_s = _learner_start_s(tmp_path / "probe")
+    duration = min(120.0, max(12.0, 1.5 * start_s))
     run = tmp_path / "run"
-    args = ["online", "--run-dir", str(run), "debug-toy", "--duration-s", "12"]  # room for online steps on a busy CPU
+    args = ["online", "--run-dir", str(run), "debug-toy", "--duration-s", f"{duration:.1f}"]
     cli.main(args)
+    timing = lambda: (f"learner start-up {start_s:.1f} s, session {duration:.1f} s; learner log: "
+                      f"{_learner_timeline(run)}")
     eps = _episodes(run)
     s = json.loads((run / "summary.json").read_text())
     assert len(eps) >= 4 and s["episode/count"] == sum(e.meta["finished"] for e in eps)
     assert {"episode/success", "episode/successes_per_hour_last20"} <= set(s)
-    assert s["learner"]["gradient_steps"] > 20 and s["learner"]["online_steps"] > 0, s["learner"]
+    assert s["learner"]["gradient_steps"] > 20 and s["learner"]["online_steps"] > 0, (s["learner"], timing())
     assert s["learner"]["transitions"] == sum(e.num_transitions for e in eps) > 16
     a = s["actor"]
-    assert a["actor/param_syncs"] >= 2 and a["actor/first_params_digest"] != a["actor/last_params_digest"], a
+    assert a["actor/param_syncs"] >= 2 and a["actor/first_params_digest"] != a["actor/last_params_digest"], (a, timing())
     for e in eps:  # what the latent MDP needs, for every decision
         n, m = e.arrays["w"].shape[0], e.num_transitions
         assert m == (n if e.meta["finished"] else max(n - 1, 0)) and e.arrays["a_inter"].shape == (n, 4, 1)
@@ -304,17 +336,20 @@ def test_arli_online_end_to_end_records_episodes_trains_syncs_and_resumes(tmp_pa
 
     cpus = sorted(os.sched_getaffinity(0))
     split = ["--split-cores"] if len(cpus) >= 2 else []
-    cli.main(["online", "--run-dir", str(run), "--resume", "debug-toy", "--duration-s", "2", *split])
+    duration2 = min(20.0, max(2.0, start_s / 6))  # a few episodes and one more block of updates
+    cli.main(["online", "--run-dir", str(run), "--resume", "debug-toy", "--duration-s", f"{duration2:.1f}", *split])
     assert sorted(os.sched_getaffinity(0)) == cpus, "the actor's cores are restored after the session"
     eps2 = _episodes(run)
     s2 = json.loads((run / "summary.json").read_text())
     assert [e.index for e in eps2] == list(range(len(eps2))) and len(eps2) > len(eps)
-    assert s2["sessions"] == 2 and s2["learner"]["gradient_steps"] > s["learner"]["gradient_steps"]
+    assert s2["sessions"] == 2 and s2["learner"]["gradient_steps"] > s["learner"]["gradient_steps"], \
+        (s2["learner"], f"second session {duration2:.1f} s", timing())
     sessions = [json.loads(x) for x in (run / "actor" / "sessions.jsonl").read_text().splitlines()]
     assert sessions[1]["learner_at_start"]["episodes"] == len(eps), "the resumed learner starts from every episode"
     assert sessions[1]["learner_at_start"]["phase"] == "online" and eps2[len(eps)].arrays["param_version"][0] > 0
     if split:  # the learner ran on the cores the actor left it
         assert sessions[1]["learner_at_start"]["cores"] == cpus[1:], sessions[1]["learner_at_start"]
+    print(f"{timing()}; second session {duration2:.1f} s")
 
 
 @pytest.mark.slow

@@ -16,7 +16,7 @@ from flax import nnx
 from arli.policies import flow, rtc
 from arli.runtime import wire
 from arli.runtime.client import PolicyClient, RemoteBackend, ServerError
-from arli.runtime.protocol import FlowBackend, PolicyMetadata, SlowBackend
+from arli.policies.protocol import FlowBackend, PolicyMetadata, SlowBackend
 from arli.runtime.server import PolicyServer, ServerConfig
 
 OBS, A, H = 5, 2, 8
@@ -45,10 +45,14 @@ def wait_until(cond, timeout_s=5.0):
         time.sleep(0.01)
 
 
-def openpi_pack(obs: np.ndarray) -> bytes:
-    """A request as openpi-client builds it: the obs map, arrays as {b'__ndarray__', data, dtype, shape}."""
-    arr = {b"__ndarray__": True, b"data": obs.tobytes(), b"dtype": obs.dtype.str, b"shape": obs.shape}
-    return msgpack.packb({"obs": arr}, use_bin_type=True)
+def openpi_array(a: np.ndarray) -> dict:
+    """An array as openpi-client's msgpack_numpy packs it: {b'__ndarray__', data, dtype, shape}."""
+    return {b"__ndarray__": True, b"data": a.tobytes(), b"dtype": a.dtype.str, b"shape": a.shape}
+
+
+def openpi_pack(obs: np.ndarray, **fields: np.ndarray) -> bytes:
+    """A request as openpi-client builds it: the obs map (and any further arrays, e.g. the noise)."""
+    return msgpack.packb({"obs": openpi_array(obs)} | {k: openpi_array(v) for k, v in fields.items()}, use_bin_type=True)
 
 
 def openpi_unpack(data: bytes):
@@ -60,18 +64,29 @@ def openpi_unpack(data: bytes):
     return msgpack.unpackb(data, object_hook=hook)
 
 
-def test_openpi_style_client_gets_metadata_first_then_actions(server):
+def test_openpi_style_client_gets_metadata_first_then_actions(server, backend):
+    """An openpi-style client (plain msgpack, no arli code) gets the metadata, then for an `infer`
+    the chunk the served policy computes: denoise(encode(obs), w), bit for bit, for the noise it
+    sends and for the noise the server draws (N(0, I) from `ServerConfig.seed`) when it sends none."""
+    obs = np.linspace(-1, 1, OBS).astype(np.float32)
+    w = np.random.default_rng(1).standard_normal((H, A)).astype(np.float32)
+    drawn = np.random.default_rng(server.config.seed).standard_normal((H, A)).astype(np.float32)  # a fresh server's first draw
+    ctx = backend.encode(obs)
+    want_w, want_drawn = backend.denoise(ctx, w), backend.denoise(ctx, drawn)
+    assert not np.array_equal(want_w, want_drawn)  # the chunk depends on the noise
+    assert not np.array_equal(want_w, backend.denoise(backend.encode(-obs), w))  # and on the observation
     with ws_client.connect(f"ws://127.0.0.1:{server.port}", compression=None, max_size=None) as ws:
         meta = openpi_unpack(ws.recv(timeout=5))
         assert meta["H"] == H and meta["action_dim"] == A and meta["obs_shape"] == [OBS]
         assert meta["time_convention"].startswith("tau=0 noise") and meta["obs_key"] == "obs"
-        ws.send(openpi_pack(np.linspace(-1, 1, OBS).astype(np.float32)))
-        reply = ws.recv(timeout=10)
-        assert isinstance(reply, bytes), reply
-        out = openpi_unpack(reply)
-        assert out["actions"].shape == (H, A) and out["actions"].dtype == np.float32
-        assert np.isfinite(out["actions"]).all()
-        assert {"encode_ms", "denoise_ms", "total_ms", "queue_ms", "decode_ms"} <= set(out["server_timing"])
+        for request, want in [(openpi_pack(obs), want_drawn), (openpi_pack(obs, noise=w), want_w)]:
+            ws.send(request)
+            reply = ws.recv(timeout=10)
+            assert isinstance(reply, bytes), reply
+            out = openpi_unpack(reply)
+            assert out["actions"].shape == (H, A) and out["actions"].dtype == np.float32
+            np.testing.assert_array_equal(out["actions"], want)
+            assert {"encode_ms", "denoise_ms", "total_ms", "queue_ms", "decode_ms"} <= set(out["server_timing"])
 
 
 def test_split_calls_equal_the_in_process_policy(server, backend):

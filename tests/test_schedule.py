@@ -1,4 +1,4 @@
-"""Hand-worked schedule tables (DESIGN.md section 2)."""
+"""Hand-worked schedule tables (docs/design.md section 2)."""
 
 import pytest
 

@@ -56,10 +56,23 @@ def test_shoot_finds_verified_solutions_on_toy():
     actions, lengths, stats = search.shoot(env, seed=3, num_solutions=4, batch=64, segments=40, max_batches=4, log=lambda s: None)
     assert actions.shape == (4, env.max_steps, 1) and stats["solutions"] == 4
     assert stats["tried"] % 64 == 0 and 0 < stats["solve_fraction"] <= 1
-    solved, end, failed = jax.vmap(lambda a: search._outcomes(env, a))(jnp.asarray(actions))
-    assert not bool(failed.any())
-    assert bool(solved.all())
-    np.testing.assert_array_equal(np.asarray(end), lengths)
+    assert set(np.unique(actions).tolist()) <= {-1.0, 0.0, 1.0}  # segments = max_steps: one piece per step
+    # each solution re-verified without the search's code: the env replayed step by step from the
+    # level's start (noise-free keys, as the search rolls), the paddle followed by hand, and success
+    # judged from the state itself: the paddle within the catch radius of the ball when it lands
+    step = jax.jit(env.step)
+    for i, (a, n) in enumerate(zip(actions, lengths)):
+        state, _ = env.reset(jax.random.PRNGKey(0))
+        paddle = float(state.paddle)
+        for t in range(env.max_steps):
+            state, _, r, done, info = step(state, jnp.asarray(a[t]), jax.random.PRNGKey(0))
+            paddle = min(1.0, max(-1.0, paddle + env.paddle_speed * float(a[t, 0])))
+            assert float(state.paddle) == pytest.approx(paddle, abs=1e-5), (i, t)
+            if bool(done):
+                break
+        assert bool(done) and t + 1 == n == env.fall_steps, (i, t, n)  # toy episodes end when the ball lands
+        assert abs(paddle - float(state.ball_x)) < env.catch_radius, (i, paddle, float(state.ball_x))
+        assert bool(info["success"]) and float(r) == 1.0, i
     again = search.shoot(env, seed=3, num_solutions=4, batch=64, segments=40, max_batches=4, log=lambda s: None)
     np.testing.assert_array_equal(again[0], actions)
 

@@ -8,7 +8,7 @@ import jax
 import numpy as np
 import pytest
 
-from arli import checkpoint, presets, train
+from arli import checkpoint, loop, presets, train
 from arli.config import ConfigError
 from arli.envs.toy import ToyEnv
 
@@ -18,16 +18,16 @@ CFG = presets.get_preset("debug_toy")
 def _state(cfg, seed):
     env = ToyEnv()
     spec = train.rollout_spec(cfg)
-    return env, spec, train.init_state(cfg, env, spec, seed)
+    return env, spec, loop.init_state(cfg, env, spec, seed)
 
 
 def test_same_seed_same_result_bitwise():
     env, spec, ts = _state(CFG, 0)
     policy, _ = train.load_base_policy(CFG, env)
-    step = jax.jit(lambda p, t: train.train_iteration(env, spec, p, 2, t))
+    step = jax.jit(lambda p, t: loop.train_iteration(env, spec, p, 2, t))
     a, _ = step(policy, ts)
-    b, _ = step(policy, train.init_state(CFG, env, spec, 0))
-    c, _ = step(policy, train.init_state(CFG, env, spec, 1))
+    b, _ = step(policy, loop.init_state(CFG, env, spec, 0))
+    c, _ = step(policy, loop.init_state(CFG, env, spec, 1))
     la, lb, lc = (jax.tree_util.tree_leaves(x) for x in (a, b, c))
     assert all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb))
     assert not all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lc) if x.shape == y.shape)
@@ -47,8 +47,8 @@ def _counted_programs():
     env = CountingToy()
     spec = train.rollout_spec(CFG)
     policy, _ = train.load_base_policy(CFG, env)
-    ts = jax.vmap(lambda s: train.init_state(CFG, env, spec, s))(np.arange(2))
-    return traces, env, spec, policy, train._block_fns(env, spec, 2, 4), ts
+    ts = jax.vmap(lambda s: loop.init_state(CFG, env, spec, s))(np.arange(2))
+    return traces, env, spec, policy, loop.jitted_programs(env, spec, 2, 4), ts
 
 
 def test_training_block_compiles_once():
@@ -64,13 +64,14 @@ def test_training_block_compiles_once():
 def test_one_evaluation_program_serves_every_act_mode():
     """The act mode is a traced index: evaluating the base, the warm-up noise, pi_rl's mean and its
     samples traces once and gives what the program specialised to each mode gives."""
-    from arli.rollout import simulate as sim
+    from arli import mdp
+    from arli.drivers import simulate as sim
 
     traces, env, spec, policy, (_, _, eval_j), ts = _counted_programs()
     keys, scale = train._eval_keys(np.arange(2), 3), np.ones(2, np.float32)
     got = {"base": np.asarray(eval_j(policy, ts.agent, keys, scale, "base"))}
     after_first = traces["n"]
-    got |= {m: np.asarray(eval_j(policy, ts.agent, keys, scale, m)) for m in sim.ACT_MODES if m != "base"}
+    got |= {m: np.asarray(eval_j(policy, ts.agent, keys, scale, m)) for m in mdp.ACT_MODES if m != "base"}
     assert after_first > 0 and traces["n"] == after_first
     for m in ("base", "mean"):
         alone = jax.jit(jax.vmap(lambda a, k, mode=m: sim.evaluate(env, spec, policy, a, mode, k, 4)))(ts.agent, keys)
@@ -113,7 +114,7 @@ def test_checkpoints_hold_only_the_filled_replay_rows(tmp_path):
     recs = checkpoint.read_jsonl(tmp_path / "run" / "metrics.jsonl")
     assert meta["buffer_rows"] == max(recs[-1]["train/transitions"]) < cfg.buffer_capacity
     env, spec, _ = train.setup(cfg)
-    template = jax.vmap(lambda s: train.init_state(cfg, env, spec, s))(np.asarray(cfg.seeds))
+    template = jax.vmap(lambda s: loop.init_state(cfg, env, spec, s))(np.asarray(cfg.seeds))
     ts, _ = train.load_run_state(tmp_path / "run", cfg, template)
     assert ts.buffer.data["obs"].shape[1] == cfg.buffer_capacity  # restored to full capacity
     assert not np.asarray(ts.buffer.data["obs"][:, meta["buffer_rows"]:]).any()  # the rest are zeros
@@ -178,6 +179,96 @@ def test_interrupt_then_resume_loses_nothing(tmp_path, monkeypatch):
     assert resumed["updates"] == ref["updates"] == recs[-1]["iteration"] * cfg.sac.utd * cfg.num_envs
 
 
+class _Killed(BaseException):
+    """What a SIGKILL leaves: the process stops where it is and no handler runs (`finetune_batch`
+    catches KeyboardInterrupt only, to save first)."""
+
+
+KILL_CFG = dataclasses.replace(CFG, env_steps=560, eval_every=160)  # rows at iterations 0, 20, 40, 54
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    """KILL_CFG run without interruption: (its directory, summary, metrics rows)."""
+    d = tmp_path_factory.mktemp("uninterrupted") / "run"
+    summary = train.finetune(KILL_CFG, d, progress=False)
+    return d, summary, checkpoint.read_jsonl(d / "metrics.jsonl")
+
+
+def _killed_in_second_save(tmp_path, monkeypatch):
+    """Run KILL_CFG and kill it in its second checkpoint save, before anything is written: the
+    metrics row of iteration 40 is on disk, the checkpoint still at 20."""
+    real, calls = train._Run.save, {"n": 0}
+
+    def save(self, ts, iteration, digest):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise _Killed
+        real(self, ts, iteration, digest)
+
+    monkeypatch.setattr(train._Run, "save", save)
+    with pytest.raises(_Killed):
+        train.finetune(KILL_CFG, tmp_path / "run", progress=False)
+    monkeypatch.undo()
+    assert checkpoint.read_meta(tmp_path / "run" / "checkpoint.msgpack")["iteration"] == 20
+    return tmp_path / "run"
+
+
+def _assert_resumed_exactly(run, resumed, uninterrupted):
+    ref_dir, ref, ref_rows = uninterrupted
+    text = (run / "metrics.jsonl").read_text()
+    assert text.endswith("\n")
+    rows = checkpoint.read_jsonl(run / "metrics.jsonl")
+    assert len(rows) == len(text.splitlines()), "a line of metrics.jsonl does not parse"  # no torn line remains, nor one glued to it
+    no_wall = lambda rs: [{k: v for k, v in r.items() if k != "time/wall_s"} for r in rs]
+    assert [r["iteration"] for r in rows] == [0, 20, 40, 54] == [r["iteration"] for r in ref_rows]
+    assert no_wall(rows) == no_wall(ref_rows)  # the same metrics, row by row, SAC's included
+    for k in ("curve", "train_curve", "final_success", "train_success", "successes_per_hour", "updates", "diagnostics"):
+        assert resumed[k] == ref[k], k
+    env, spec, _ = train.setup(KILL_CFG)
+    template = jax.vmap(lambda s: loop.init_state(KILL_CFG, env, spec, s))(np.asarray(KILL_CFG.seeds))
+    got, want = (train.load_run_state(d, KILL_CFG, template)[0] for d in (run, ref_dir))
+    for x, y in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_a_kill_between_a_metrics_row_and_its_checkpoint_resumes_exactly(tmp_path, monkeypatch, uninterrupted):
+    """A SIGKILL after a block's metrics row was appended and before its checkpoint was saved: the
+    resumed run drops the row past the checkpoint, replays that block, and ends with the metrics
+    and state of the run that was never interrupted."""
+    run = _killed_in_second_save(tmp_path, monkeypatch)
+    assert [r["iteration"] for r in checkpoint.read_jsonl(run / "metrics.jsonl")] == [0, 20, 40]  # a row ahead
+    resumed = train.finetune(KILL_CFG, run, resume=True, progress=False)
+    _assert_resumed_exactly(run, resumed, uninterrupted)
+
+
+def test_a_torn_last_metrics_line_is_dropped_on_resume(tmp_path, monkeypatch, uninterrupted):
+    """A SIGKILL in the middle of appending a row (a partial last line, past the checkpoint): the
+    reader skips it and keeps every whole row, and the resumed run rewrites the file without it and
+    ends as the uninterrupted run."""
+    run = _killed_in_second_save(tmp_path, monkeypatch)
+    path = run / "metrics.jsonl"
+    raw = path.read_bytes()
+    last = raw.rstrip(b"\n").rfind(b"\n") + 1
+    path.write_bytes(raw[: last + (len(raw) - last) // 2])  # half of row 40, no newline
+    assert [r["iteration"] for r in checkpoint.read_jsonl(path)] == [0, 20]
+    resumed = train.finetune(KILL_CFG, run, resume=True, progress=False)
+    _assert_resumed_exactly(run, resumed, uninterrupted)
+
+
+@pytest.mark.xfail(strict=True, reason="arli.checkpoint.append_jsonl appends after a torn last line without "
+                   "ending it, so the new row joins the fragment and read_jsonl drops both (runtime/learner.py "
+                   "and runtime/online.py append after a resume without rewriting the file)")
+def test_a_row_appended_after_a_torn_line_is_kept(tmp_path):
+    path = tmp_path / "metrics.jsonl"
+    checkpoint.write_jsonl(path, [{"iteration": 0}, {"iteration": 1}])
+    with open(path, "a") as f:
+        f.write('{"iteration": 2, "env_st')  # killed in the middle of an append
+    assert [r["iteration"] for r in checkpoint.read_jsonl(path)] == [0, 1]
+    checkpoint.append_jsonl(path, {"iteration": 3})
+    assert [r["iteration"] for r in checkpoint.read_jsonl(path)] == [0, 1, 3]
+
+
 def test_existing_run_dir_needs_resume(tmp_path):
     train.finetune(CFG, tmp_path / "r", progress=False)
     with pytest.raises(ConfigError, match="--resume"):
@@ -221,7 +312,7 @@ def test_varying_observation_features_come_from_the_base_policy_file(tmp_path):
     cfg = dataclasses.replace(cfg, base_policy=str(path))
     _, spec, _ = train.setup(cfg)
     assert spec.rl_features == (0, 2)
-    ts = train.init_state(cfg, env, spec, 0)
+    ts = loop.init_state(cfg, env, spec, 0)
     assert ts.buffer.data["obs"].shape[-1] == spec.rl_state_dim(env.obs_dim, env.action_dim) < train.rollout_spec(CFG).rl_state_dim(env.obs_dim, env.action_dim)
 
 
@@ -243,7 +334,7 @@ def test_a_batch_of_methods_reproduces_each_method_run_alone(tmp_path):
         assert b["method"] == c.method and b["batched_with"] == [x.method for x in cfgs if x is not c]
         assert b["curve"] == alone["curve"] and b["train_curve"] == alone["train_curve"]
         env, spec, _ = train.setup(c)
-        template = jax.vmap(lambda s: train.init_state(c, env, spec, s))(np.asarray(c.seeds))
+        template = jax.vmap(lambda s: loop.init_state(c, env, spec, s))(np.asarray(c.seeds))
         got, _ = train.load_run_state(tmp_path / "batch" / c.method, c, template)
         want, _ = train.load_run_state(tmp_path / "alone" / c.method, c, template)
         for x, y in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want)):
@@ -290,6 +381,6 @@ def test_sampled_noise_evaluation_is_added_beside_the_mean_one(tmp_path):
 
 def test_a_fractional_utd_spreads_the_gradient_steps_over_cycles():
     """(a run's own count: `test_residual.py::test_residual_method_trains`)"""
-    assert [train.updates_per_cycle(u, n) for u, n in ((2, 8), (0.08, 25), (0.25, 8), (0.01, 25))] == [16, 2, 2, 1]
+    assert [loop.updates_per_cycle(u, n) for u, n in ((2, 8), (0.08, 25), (0.25, 8), (0.01, 25))] == [16, 2, 2, 1]
     with pytest.raises(ValueError, match="utd"):
         dataclasses.replace(CFG.sac, utd=0)

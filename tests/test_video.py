@@ -13,7 +13,7 @@ from PIL import Image
 
 from arli import video
 from arli.config import ConfigError, Timing
-from arli.rollout import simulate as sim
+from arli import mdp
 from conftest import TraceEnv, identity_policy
 
 
@@ -27,7 +27,7 @@ class DrawnTraceEnv(TraceEnv):
 
 def test_record_and_write_gif(tmp_path):
     env = DrawnTraceEnv(max_steps=12, success_step=9)
-    spec = sim.RolloutSpec(timing=Timing(H=8, e=4, d=2, d_rl=1))
+    spec = mdp.RolloutSpec(timing=Timing(H=8, e=4, d=2, d_rl=1))
     frames, successes = video.record(env, spec, identity_policy(1, 2, 8), None, "base", jax.random.PRNGKey(0), 3)
     assert successes == [True, True, True]
     for ep in frames:  # the reset, then every step to the success at step 9

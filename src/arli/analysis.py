@@ -32,19 +32,6 @@ import numpy as np
 from arli import checkpoint
 from arli.agents import sac
 from arli.config import ConfigError
-from arli.experiments import compare
-
-CHECKPOINT_DIR = "checkpoints"
-
-
-def kept_checkpoint_path(run_dir: str | Path, iteration: int) -> Path:
-    return Path(run_dir) / CHECKPOINT_DIR / f"{iteration:07d}.msgpack"
-
-
-def kept_checkpoints(run_dir: str | Path) -> list[Path]:
-    """The checkpoints a `--keep-checkpoints` run kept, in training order."""
-    return sorted((Path(run_dir) / CHECKPOINT_DIR).glob("*.msgpack"))
-
 
 def noise_stats(config: sac.SACConfig, actor: sac.Actor, states: jax.Array) -> tuple[np.ndarray, np.ndarray]:
     """Mean and variance `[n, W]` of the pre-tanh Gaussian pi_rl predicts at `states` `[n, R]`."""
@@ -93,8 +80,8 @@ def held_out_episodes(env, spec, policy, agent: sac.SACAgent, seed: int, per_kin
                       ) -> list[dict]:
     """Up to `per_kind` successful and `per_kind` failed episodes of the final pi_rl (sampled noise),
     each with its inference steps' RL states, from keys of their own."""
-    from arli.runtime.engine import Engine, cycles
-    from arli.runtime.protocol import FlowBackend
+    from arli.drivers.host import Engine, cycles
+    from arli.policies.protocol import FlowBackend
 
     key = jax.random.fold_in(jax.random.PRNGKey(seed), 0xA11A)  # no training or evaluation key derives from this
     found: dict[bool, list[dict]] = {True: [], False: []}
@@ -115,18 +102,18 @@ def analyze(run_dir: str | Path, seed_index: int = 0, per_kind: int = 2, max_epi
             out_dir: str | Path | None = None, command: str | None = None) -> dict:
     """The analysis of one seed of a run (module docstring); writes `analysis.json` and one PNG per
     episode to `out_dir` (default `<run_dir>/analysis`)."""
-    from arli import train
+    from arli import loop, train
 
     run_dir = Path(run_dir)
     cfg = train.run_config(run_dir)
-    paths = kept_checkpoints(run_dir)
+    paths = checkpoint.kept_checkpoints(run_dir)
     if len(paths) < 2:
         raise ConfigError(f"{run_dir} kept {len(paths)} checkpoint(s); the analysis needs two or more: finetune with "
                           "--keep-checkpoints")
     if not 0 <= seed_index < len(cfg.seeds):
         raise ConfigError(f"--seed-index must be in [0, {len(cfg.seeds)}), the run has seeds {list(cfg.seeds)}")
     env, spec, policy, _, _ = train.setup_batch([cfg])
-    template = train.init_state(cfg, env, spec, jnp.asarray(cfg.seeds[seed_index])).agent
+    template = loop.init_state(cfg, env, spec, jnp.asarray(cfg.seeds[seed_index])).agent
     batched = jax.tree_util.tree_map(lambda x: jnp.stack([x] * len(cfg.seeds)), template.actor)
     actors, iterations, env_steps = [], [], []
     for p in paths:
@@ -135,7 +122,7 @@ def analyze(run_dir: str | Path, seed_index: int = 0, per_kind: int = 2, max_epi
         iterations.append(m["iteration"])
         env_steps.append(m["env_steps"][seed_index])
     final = template.replace(actor=actors[-1])
-    conf = train.sac_config(cfg)
+    conf = loop.sac_config(cfg)
     eps = held_out_episodes(env, spec, policy, final, cfg.seeds[seed_index], per_kind, max_episodes)
     if not eps:
         raise ConfigError(f"no episode ended within {max_episodes} held-out episodes; raise --max-episodes")
@@ -143,7 +130,7 @@ def analyze(run_dir: str | Path, seed_index: int = 0, per_kind: int = 2, max_epi
         "run_dir": str(run_dir), "method": cfg.method, "env": cfg.env, "seed": cfg.seeds[seed_index],
         "rl_state": spec.rl_state, "latent_dimensions": spec.w_dim(env.action_dim),
         "checkpoint_iterations": iterations, "checkpoint_env_steps": env_steps, "command": command,
-        "machine": compare.machine(),
+        "machine": checkpoint.machine(),
         "episodes": [{"episode": e["episode"], "success": e["success"], **episode_dynamics(conf, actors, e["states"])}
                      for e in eps],
     }

@@ -7,6 +7,7 @@ import dataclasses
 import fcntl
 import json
 import os
+import platform
 import shlex
 import subprocess
 import sys
@@ -107,6 +108,25 @@ def git_commit() -> str | None:
         ).stdout.strip() or None
     except Exception:
         return None
+
+
+def machine() -> str:
+    """A short description of the machine a result came from."""
+    return f"{platform.machine()} {os.cpu_count()} cores, {platform.system()}, jax {jax.__version__} on {jax.default_backend()}"
+
+
+KEPT_CHECKPOINTS = "checkpoints"
+"""The folder of a run directory where `--keep-checkpoints` keeps pi_rl's actor after every evaluation."""
+
+
+def kept_checkpoint_path(run_dir: str | Path, iteration: int) -> Path:
+    """Where a `--keep-checkpoints` run keeps pi_rl's actor after `iteration` training iterations."""
+    return Path(run_dir) / KEPT_CHECKPOINTS / f"{iteration:07d}.msgpack"
+
+
+def kept_checkpoints(run_dir: str | Path) -> list[Path]:
+    """The checkpoints a `--keep-checkpoints` run kept, in training order."""
+    return sorted((Path(run_dir) / KEPT_CHECKPOINTS).glob("*.msgpack"))
 
 
 def command_line() -> str:

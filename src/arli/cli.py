@@ -358,7 +358,7 @@ def main(argv: list[str] | None = None) -> None:
         else:
             cls, fn = COMMANDS[name]
             fn(tyro.cli(cls, args=rest, prog=f"arli {name}", description=cls.__doc__))
-    except (ConfigError, FileNotFoundError, ValueError) as err:
+    except (ConfigError, FileNotFoundError, ValueError, ConnectionError) as err:
         print(f"arli {name}: error: {err}", file=sys.stderr)
         sys.exit(2)
     except KeyboardInterrupt:

@@ -1,4 +1,4 @@
-"""Typed frozen configs shared across arli (timing of DESIGN.md section 2)."""
+"""Typed frozen configs shared across arli (timing of docs/design.md section 2)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ class ConfigError(ValueError):
 
 @dataclasses.dataclass(frozen=True)
 class Timing:
-    """Chunking and inference-latency timing (DESIGN.md section 2; paper section 3)."""
+    """Chunking and inference-latency timing (docs/design.md section 2; paper section 3)."""
 
     H: int = 8
     """Chunk length: actions predicted per chunk."""
@@ -56,6 +56,16 @@ class Timing:
             raise ConfigError(f"mode must be 'async' or 'sync', got {self.mode!r}")
         if self.first_chunk not in ("hold", "zero_latency"):
             raise ConfigError(f"first_chunk must be 'hold' or 'zero_latency', got {self.first_chunk!r}")
+
+    @classmethod
+    def placeholder(cls, H: int, e: int, mode: Literal["async", "sync"] = "async") -> Timing:
+        """A valid timing of chunks `H` / `e` whose delays are not known yet (the wall clock measures
+        d and d_rl, or takes them from the run): the largest d that fits (d <= e, d + e <= H), d_rl 0."""
+        if mode == "async" and e >= H:
+            raise ConfigError(f"e={e} leaves no room for a delay in a chunk of H={H} (async needs d + e <= H with "
+                              f"d >= 1); lower --e below {H} or use a base policy with longer chunks (the paper's "
+                              "real-world H is 50)")
+        return cls(H=H, e=e, d=0 if mode == "sync" else min(e, H - e), d_rl=0, mode=mode)
 
     @property
     def cycle_length(self) -> int:

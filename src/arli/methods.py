@@ -20,7 +20,7 @@ class Method:
     """RTC inpainting guidance towards the committed actions."""
     description: str = ""
     residual: bool = False
-    """Residual RL on the executed actions instead of noise steering (DESIGN section 6)."""
+    """Residual RL on the executed actions instead of noise steering (docs/design.md section 6)."""
 
 
 METHODS: dict[str, Method] = {

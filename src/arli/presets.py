@@ -10,12 +10,12 @@ from arli.agents import dsrl, residual
 from arli.agents.dsrl import NoiseConfig
 from arli.agents.sac import SACConfig
 from arli.config import ConfigError, Timing
-from arli.rollout.simulate import RTCConfig
+from arli.policies.rtc import RTCConfig
 
 
 @dataclasses.dataclass(frozen=True)
 class FinetuneConfig:
-    """One finetuning run (DESIGN.md sections 2, 5, 9, 10)."""
+    """One finetuning run (docs/design.md sections 2, 6 and 9)."""
 
     env: str = "toy"
     """Task: `toy` or `kinetix/<level>`."""
@@ -41,7 +41,7 @@ class FinetuneConfig:
     """Per-step discount of the residual baseline (its transitions are single steps)."""
     rl_obs: Literal["all", "varying"] = "all"
     """Observation features pi_rl and the critic see: `all`, or `varying` (only those that vary over
-    the base policy's demonstrations, recorded in its file; the CPU pruning of DESIGN.md section 10)."""
+    the base policy's demonstrations, recorded in its file; the CPU pruning of docs/design.md section 9)."""
     reward: Literal["dsrl", "sum"] = "dsrl"
     """Latent-MDP reward: dsrl (-1 per chunk, 0 at success) or the summed env reward."""
     gamma: float = 0.999

@@ -1,4 +1,4 @@
-"""The timing of asynchronous chunked execution as pure functions (DESIGN.md section 2).
+"""The timing of asynchronous chunked execution as pure functions (docs/design.md section 2).
 
 Absolute episode time. Chunk `A_j`'s inference starts at step `S_j` (the backbone sees `s_{S_j}`),
 `pi_rl` sees `s_{S_j + d - d_rl}`, and position `i` of `A_j` belongs to step `chunk_step(j, i)`:
@@ -177,6 +177,12 @@ def cycle_plan(timing: Timing, first: bool) -> CyclePlan:
     prologue = tuple(t - s_j for t in range(decision_step(timing, 0))) if first else ()
     return CyclePlan(tuple(kind), tuple(index), tuple(start + k < stop for k in range(L)), stop - start,
                      tuple(target), s_next - start, prologue)
+
+
+def episode_cycles(timing: Timing, max_steps: int) -> int:
+    """The most decision cycles an episode of at most `max_steps` steps spans: one per cycle length
+    it covers, plus one for its prologue (before the first decision) and one for a partial last cycle."""
+    return -(-max_steps // timing.cycle_length) + 2
 
 
 def table(timing: Timing, num_steps: int) -> list[str]:

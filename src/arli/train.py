@@ -1,10 +1,10 @@
-"""Online finetuning of a frozen flow policy with noise-space SAC under simulated latency.
+"""Online finetuning of a frozen flow policy with noise-space SAC under simulated latency: the
+imperative shell around the loop's pure programs (`arli.loop`).
 
-Pure per-seed functions (`init_state`, `collect`, `train_iteration`) are vmapped over runs and
-jitted once: the seeds of a method, and with `finetune_batch` several methods of equal shapes
-(`batch_groups`: e.g. dsrl with dsrl_rtc, whose RTC guidance is a per-run scale of 0 or 1). The
-drivers `finetune` / `finetune_batch` are the imperative shell: warm-up, training blocks, periodic
-evaluation, metrics JSONL, atomic checkpoints and resume, one run directory per method.
+The loop's per-seed programs are vmapped over runs and jitted once: the seeds of a method, and with
+`finetune_batch` several methods of equal shapes (`batch_groups`: e.g. dsrl with dsrl_rtc, whose RTC
+guidance is a per-run scale of 0 or 1). `finetune` / `finetune_batch` run them: warm-up, training
+blocks, periodic evaluation, metrics JSONL, atomic checkpoints and resume, one run directory per method.
 """
 
 from __future__ import annotations
@@ -19,71 +19,35 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
 
-from arli import checkpoint, presets
-from arli.agents import dsrl, sac
+from arli import checkpoint, mdp, presets
+from arli.agents import dsrl
 from arli.config import ConfigError
-from arli.data import replay
 from arli.envs import registry
-from arli.envs.base import Env, is_host, seen_dim, view_image_shape
+from arli.envs.base import Env, is_host, seen_dim
+from arli.loop import (TrainState, block_programs, init_state, sac_config, start_mode,
+                       updates_per_cycle)
+from arli.mdp import RolloutSpec
 from arli.methods import get_method
 from arli.metrics import successes_per_hour
 from arli.policies import flow
-from arli.rollout import simulate as sim
 
-
-@struct.dataclass
-class TrainState:
-    """Everything a run carries for one seed (a pytree; vmapped over seeds)."""
-
-    agent: sac.SACAgent
-    buffer: replay.ReplayBuffer
-    carries: sim.Carry | None  # [N] per environment (None: a host env, whose episodes live in step clocks)
-    rng: jax.Array
-    env_steps: jax.Array
-    transitions: jax.Array
-    episodes: jax.Array
-    successes: jax.Array
-    episode_steps: jax.Array  # [N] steps of each environment's current episode so far
-    recent: replay.ReplayBuffer  # the last RECENT_EPISODES ended episodes: {"steps", "success"}
-
-
-RECENT_EPISODES = 20
-"""Ended training episodes kept for the successes-per-hour estimate (the paper's window)."""
 
 RESUMABLE_CHANGES = ("env_steps", "keep_checkpoints")
 """Config fields a resumed run may change (extending its budget); everything else must match."""
 
 
-def rollout_spec(cfg: presets.FinetuneConfig, policy_meta: dict | None = None) -> sim.RolloutSpec:
+def rollout_spec(cfg: presets.FinetuneConfig, policy_meta: dict | None = None) -> RolloutSpec:
     """The static rollout description of a config's method (`policy_meta`: the base policy's file
     metadata, which holds the varying observation features `rl_obs="varying"` keeps)."""
-    m = get_method(cfg.method)
-    timing = dataclasses.replace(cfg.timing, mode=m.mode)
-    return sim.RolloutSpec(
-        timing=timing, rl_state=m.rl_state, rtc=cfg.rtc if m.rtc else None, noise=cfg.noise,
-        reward=cfg.reward, gamma=cfg.residual_gamma if m.residual else cfg.gamma,
-        b_w=sac_config(cfg).b_w, residual=m.residual, rl_features=rl_features(cfg, policy_meta),
+    return mdp.method_spec(
+        cfg.method, cfg.timing, rtc=cfg.rtc, noise=cfg.noise, reward=cfg.reward, gamma=cfg.gamma,
+        b_w=sac_config(cfg).b_w, residual_gamma=cfg.residual_gamma,
+        rl_features=mdp.rl_features(cfg.rl_obs, policy_meta, cfg.base_policy or cfg.env),
     )
 
 
-def rl_features(cfg: presets.FinetuneConfig, policy_meta: dict | None) -> tuple[int, ...] | None:
-    """Observation indices pi_rl sees: None (all) or the base policy's recorded varying features."""
-    if cfg.rl_obs == "all":
-        return None
-    if cfg.rl_obs != "varying":
-        raise ConfigError(f"rl_obs must be 'all' or 'varying', got {cfg.rl_obs!r}")
-    features = (policy_meta or {}).get("obs_varying_features")
-    if not features:
-        raise ConfigError(
-            f"rl_obs='varying' needs the base policy's 'obs_varying_features' metadata, which "
-            f"{cfg.base_policy or cfg.env!r} lacks; rebuild it with `arli pretrain` or pass --rl-obs all"
-        )
-    return tuple(int(i) for i in features)
-
-
-def setup(cfg: presets.FinetuneConfig) -> tuple[Env, sim.RolloutSpec, flow.FlowPolicy]:
+def setup(cfg: presets.FinetuneConfig) -> tuple[Env, RolloutSpec, flow.FlowPolicy]:
     """Environment, rollout spec and frozen base policy of a config."""
     return setup_batch([cfg])[:3]
 
@@ -93,136 +57,6 @@ def base_policy_digest(cfg: presets.FinetuneConfig) -> str:
     import hashlib
 
     return hashlib.sha256(registry.base_policy_path(cfg.env, cfg.base_policy).read_bytes()).hexdigest()
-
-
-def sac_config(cfg: presets.FinetuneConfig) -> sac.SACConfig:
-    """The SAC settings of the config's method (residual RL has its own table)."""
-    return cfg.residual_sac if get_method(cfg.method).residual else cfg.sac
-
-
-def agent_config(cfg: presets.FinetuneConfig, env: Env, spec: sim.RolloutSpec) -> sac.SACConfig:
-    """The SAC config of a run's agent: `sac_config`, with an image env's pixel layout filled in
-    (its images in s_rl, for pixel SAC's CNN)."""
-    conf = sac_config(cfg)
-    shape = view_image_shape(env)
-    if shape is None:
-        return conf
-    if spec.rl_features is not None:
-        raise ConfigError("rl_obs='varying' selects features of vector observations; use --rl-obs all with an image env")
-    return dataclasses.replace(conf, image_shape=shape, image_offsets=spec.obs_offsets(seen_dim(env), env.action_dim))
-
-
-def init_state(cfg: presets.FinetuneConfig, env: Env, spec: sim.RolloutSpec, seed: jax.Array) -> TrainState:
-    """A fresh agent, empty buffer and fresh episodes, every key derived from `seed` (a host env's
-    episodes live in its step clocks, `arli.rollout.host`, and `carries` is None)."""
-    root = jax.random.PRNGKey(seed)
-    k_agent, k_env, k_run = (jax.random.fold_in(root, i) for i in range(3))
-    obs_dim = spec.rl_state_dim(seen_dim(env), env.action_dim)
-    w_dim = spec.w_dim(env.action_dim)
-    agent = sac.create(k_agent, agent_config(cfg, env, spec), obs_dim, w_dim)
-    example = sim.make_transition(
-        obs=jnp.zeros(obs_dim), actions=jnp.zeros(w_dim), rewards=jnp.float32(0), masks=jnp.float32(0),
-        discounts=jnp.float32(0), next_obs=jnp.zeros(obs_dim),
-    )
-    buffer = replay.create(example, cfg.buffer_capacity)
-    carries = None if is_host(env) else jax.vmap(lambda k: sim.init_carry(env, spec, k))(jax.random.split(k_env, cfg.num_envs))
-    z = jnp.zeros(4, jnp.int32)  # four distinct counters (a donated state may not alias its leaves)
-    recent = replay.create({"steps": jnp.int32(0), "success": jnp.bool_(False)}, RECENT_EPISODES)
-    return TrainState(agent, buffer, carries, k_run, z[0], z[1], z[2], z[3],
-                      jnp.zeros((cfg.num_envs,), jnp.int32), recent)
-
-
-def cycle_keys(ts: TrainState, num_envs: int) -> tuple[jax.Array, jax.Array]:
-    """(the run's next rng, one key per environment) of a collection cycle."""
-    rng, key = jax.random.split(ts.rng)
-    return rng, jax.random.split(key, num_envs)
-
-
-def collect(env: Env, spec: sim.RolloutSpec, policy: flow.FlowPolicy, act_mode: sim.ActMode, ts: TrainState,
-            rtc_scale: jax.Array | float = 1.0):
-    """One decision cycle in every environment; the transitions go into the buffer."""
-    rng, keys = cycle_keys(ts, ts.carries.start.shape[0])
-    carries, trans, valid, stats = jax.vmap(
-        lambda c, k: sim.run_cycle(env, spec, policy, ts.agent, act_mode, c, k, rtc_scale=rtc_scale)
-    )(ts.carries, keys)
-    if spec.residual:  # [N, L] per-step transitions -> [N * L]
-        trans, valid = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), (trans, valid))
-    return absorb(ts.replace(carries=carries, rng=rng), trans, valid, stats), stats
-
-
-def absorb(ts: TrainState, trans: sim.Transition, valid: jax.Array, stats: dict) -> TrainState:
-    """A cycle's transitions (`valid` ones) into the buffer and its per-environment stats ([N]
-    env_steps, episodes, successes) into the run's counters and recent-episode window."""
-    buffer = replay.add(ts.buffer, trans, valid)
-    steps = ts.episode_steps + stats["env_steps"]  # [N]
-    recent = replay.add(ts.recent, {"steps": steps, "success": stats["successes"]}, stats["episodes"])
-    return ts.replace(
-        buffer=buffer, recent=recent,
-        episode_steps=jnp.where(stats["episodes"], 0, steps),
-        env_steps=ts.env_steps + stats["env_steps"].sum(),
-        transitions=ts.transitions + valid.sum(),
-        episodes=ts.episodes + stats["episodes"].sum(),
-        successes=ts.successes + stats["successes"].sum(),
-    )
-
-
-def learn(ts: TrainState, num_updates: int):
-    """`num_updates` SAC gradient steps on the run's buffer -> (state, mean metrics)."""
-    rng, key = jax.random.split(ts.rng)
-    agent, metrics = sac.update_from_buffer(ts.agent, ts.buffer, key, num_updates)
-    return ts.replace(agent=agent, rng=rng), metrics
-
-
-def train_iteration(env, spec, policy, num_updates: int, ts: TrainState, rtc_scale: jax.Array | float = 1.0):
-    """Collect one cycle with pi_rl, then `num_updates` SAC gradient steps (UTD x envs)."""
-    ts, _ = collect(env, spec, policy, "policy", ts, rtc_scale)
-    return learn(ts, num_updates)
-
-
-def _block_fns(env: Env, spec: sim.RolloutSpec, num_updates: int, eval_episodes: int):
-    """Jitted programs vmapped over runs (seeds, and methods of equal shapes), each run with its
-    RTC scale: warm-up block, training block (-> state, the metrics of its last iteration),
-    evaluation."""
-
-    def warm(policy, ts, rtc_scale, n):
-        return jax.lax.fori_loop(0, n, lambda _, t: collect(env, spec, policy, "warmup", t, rtc_scale)[0], ts)
-
-    def train(policy, ts, rtc_scale, n):
-        step = lambda carry: train_iteration(env, spec, policy, num_updates, carry[0], rtc_scale)
-        shapes = jax.eval_shape(step, (ts, None))[1]
-        metrics = jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
-        return jax.lax.fori_loop(0, n, lambda _, carry: step(carry), (ts, metrics))
-
-    def evaluate(policy, agent, key, rtc_scale, mode):
-        return sim.evaluate(env, spec, policy, agent, mode, key, eval_episodes, rtc_scale)
-
-    # the number of cycles `n` is an argument, not a constant: a block of any length (the last,
-    # shorter one included) runs the same compiled program; the train state is donated, so that
-    # XLA updates the replay buffers in place instead of copying them
-    warm_j = jax.jit(jax.vmap(warm, in_axes=(None, 0, 0, None)), donate_argnums=1)
-    train_j = jax.jit(jax.vmap(train, in_axes=(None, 0, 0, None)), donate_argnums=1)
-    # the act mode is an index as well: one evaluation program for the base, pi_rl's mean and its samples
-    eval_modes = jax.jit(jax.vmap(evaluate, in_axes=(None, 0, 0, 0, None)))
-    eval_j = lambda policy, agent, key, rtc_scale, mode: eval_modes(policy, agent, key, rtc_scale, sim.mode_index(mode))
-    return warm_j, train_j, eval_j
-
-
-def block_programs(env: Env, spec: sim.RolloutSpec, policy: flow.FlowPolicy, num_envs: int, num_updates: int,
-                   eval_episodes: int, seeds: jax.Array, rtc_scale: jax.Array):
-    """The loop's (warm-up, training, evaluation) programs: jitted (`_block_fns`), or for a host env
-    the same three run by the host engine's step clocks (`arli.rollout.host`)."""
-    if is_host(env):
-        from arli.rollout.host import HostPrograms
-
-        return HostPrograms(env, spec, policy, num_envs, num_updates, eval_episodes, seeds, rtc_scale).programs()
-    return _block_fns(env, spec, num_updates, eval_episodes)
-
-
-def start_mode(spec: sim.RolloutSpec) -> sim.ActMode:
-    """How the base policy acts in the data a run starts from, which is how its base success is
-    measured: DSRL/ARLI warm up with `dsrl.sample_warmup_noise` (N(0, sigma^2), clipped into
-    pi_rl's support); residual RL starts from the base policy's own noise (`dsrl.sample_base_noise`) with a zero edit."""
-    return "base" if spec.residual else "warmup"
 
 
 def start_noise_description(cfg: presets.FinetuneConfig) -> str:
@@ -238,7 +72,7 @@ def batch_groups(cfg: presets.FinetuneConfig, methods) -> list[list[str]]:
     """`methods` grouped so that each group can run as one compiled program: their rollouts and
     agents have equal shapes and differ at most in RTC guidance (e.g. dsrl with dsrl_rtc, arli with
     arli_rtc). Order is kept within and across groups."""
-    groups: dict[sim.RolloutSpec, list[str]] = {}
+    groups: dict[RolloutSpec, list[str]] = {}
     for m in methods:
         c = dataclasses.replace(cfg, method=m, rl_obs="all")
         spec = dataclasses.replace(rollout_spec(c), rtc=None)
@@ -246,7 +80,7 @@ def batch_groups(cfg: presets.FinetuneConfig, methods) -> list[list[str]]:
     return list(groups.values())
 
 
-def setup_batch(cfgs) -> tuple[Env, sim.RolloutSpec, flow.FlowPolicy, jax.Array, jax.Array]:
+def setup_batch(cfgs) -> tuple[Env, RolloutSpec, flow.FlowPolicy, jax.Array, jax.Array]:
     """Environment, shared rollout spec and base policy of configs that run as one program, and
     per run (each config's seeds, config after config) its seed and RTC scale (1 or 0); a
     ConfigError says what differs when they cannot."""
@@ -319,9 +153,7 @@ class _Run:
         meta = {"iteration": iteration, "base_policy_sha256": digest, "buffer_rows": rows}
         checkpoint.save(self.ckpt, part.replace(buffer=part.buffer.replace(data=data)), meta, config=self.cfg)
         if self.cfg.keep_checkpoints:
-            from arli.analysis import kept_checkpoint_path
-
-            checkpoint.save(kept_checkpoint_path(self.dir, iteration), part.agent.actor,
+            checkpoint.save(checkpoint.kept_checkpoint_path(self.dir, iteration), part.agent.actor,
                             {"iteration": iteration, "env_steps": np.asarray(part.env_steps).tolist()}, config=self.cfg)
 
     def load(self, template: TrainState) -> tuple[TrainState, dict]:
@@ -375,12 +207,6 @@ def _open_runs(runs: list[_Run], template: TrainState, resume: bool, digest: str
 HOST_PROGRESS_CYCLES = 20
 """Decision cycles a host-engine training block runs between two progress updates (its JAX
 counterpart is one compiled scan per evaluation interval)."""
-
-
-def updates_per_cycle(utd: float, transitions: int) -> int:
-    """SAC gradient steps after each cycle of `transitions` new transitions: `utd` per transition,
-    rounded to the nearest int and at least 1."""
-    return max(1, round(utd * transitions))
 
 
 def finetune_batch(cfgs, run_dirs, resume: bool = False, progress: bool = True) -> list[dict]:

@@ -15,8 +15,8 @@ from arli.config import ConfigError
 
 def record(env, spec, policy, agent, act_mode: str, key: jax.Array, episodes: int) -> tuple[list[list[np.ndarray]], list[bool]]:
     """Frames of `episodes` episodes (from the reset on) and whether each succeeded."""
-    from arli.runtime.engine import Engine, cycles
-    from arli.runtime.protocol import FlowBackend
+    from arli.drivers.host import Engine, cycles
+    from arli.policies.protocol import FlowBackend
 
     if not hasattr(env, "frame"):
         raise ConfigError(f"{type(env).__name__} cannot draw its states (no `frame`); videos need Kinetix or Aloha")
@@ -52,14 +52,14 @@ def write_gif(episodes: list[list[np.ndarray]], path: str | Path, fps: float = 2
 def run_videos(run_dir: str | Path, out: str | Path, episodes: int = 2, seed_index: int = 0) -> dict:
     """GIFs of a finetuning run's trained pi_rl (mean noise) at `out` and of its base policy (the
     noise the run starts from) beside it (`<stem>_base.gif`), on the same episodes' keys."""
-    from arli import train
+    from arli import loop, train
 
     out = Path(out)
     cfg, env, spec, policy, _, _, ts, _ = train.open_run(run_dir)
     agent = jax.tree_util.tree_map(lambda x: x[seed_index], ts.agent)
     key = jax.random.fold_in(jax.random.PRNGKey(cfg.seeds[seed_index]), 0x51DE0)
     result = {}
-    for name, mode, path in (("pi_rl", "mean", out), ("base", train.start_mode(spec), out.with_name(f"{out.stem}_base{out.suffix}"))):
+    for name, mode, path in (("pi_rl", "mean", out), ("base", loop.start_mode(spec), out.with_name(f"{out.stem}_base{out.suffix}"))):
         frames, successes = record(env, spec, policy, agent, mode, key, episodes)
         write_gif(frames, path)  # every 2nd frame at 25 fps: real time at the 50 Hz control rate
         result[name] = {"path": str(path), "successes": successes, "frames": sum(map(len, frames))}

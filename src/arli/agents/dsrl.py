@@ -1,4 +1,4 @@
-"""DSRL: noise-space SAC on top of `sac.py` (DESIGN.md section 5; paper section 3, appendix tables).
+"""DSRL: noise-space SAC on top of `sac.py` (docs/design.md section 6; paper section 3, appendix tables).
 
 `pi_rl` is a plain `sac.SACAgent` whose "actions" are the noise `w` handed to the frozen flow
 policy (`policies/flow.py` denoises it; the base policy is never part of the agent). This module
@@ -25,7 +25,7 @@ SUPPORT_MARGIN = 0.999
 
 @dataclasses.dataclass(frozen=True)
 class NoiseConfig:
-    """Noise parametrisation and warm-up distribution of DSRL (DESIGN §5, paper offline table)."""
+    """Noise parametrisation and warm-up distribution of DSRL (docs/design.md section 6, paper offline table)."""
 
     kind: Literal["repeated", "full"] = "repeated"
     """repeated: one [A] vector repeated along the H-long chunk (paper); full: the whole [H, A]."""
@@ -71,7 +71,7 @@ def sample_warmup_noise(
     """Warm-up w `[w_dim]`: N(0, sigma^2 I), clipped to +-warmup_clip, then into +-0.999 b_w.
 
     Store exactly this `w` in the buffer (it is what gets denoised). The final clip fixes a known
-    defect of the reference code (DESIGN §5): its warm-up noise could fall outside +-b_w, which the
+    defect of the reference code (docs/design.md section 6): its warm-up noise could fall outside +-b_w, which the
     actor b_w tanh(u) can never produce, so the critic was trained on actions off the policy's
     support and the warm-up data described a different action space than the one being learned.
     """
@@ -83,7 +83,7 @@ def sample_warmup_noise(
 
 
 def sample_base_noise(key: jax.Array, noise: NoiseConfig, H: int, action_dim: int) -> jax.Array:
-    """Base-policy noise w ~ N(0, base_sigma^2 I) `[w_dim]` in the chosen parametrisation (DESIGN §5, eval)."""
+    """Base-policy noise w ~ N(0, base_sigma^2 I) `[w_dim]` in the chosen parametrisation (docs/design.md section 6, eval)."""
     return noise.base_sigma * jax.random.normal(key, (w_dim(noise, H, action_dim),))
 
 
@@ -97,7 +97,7 @@ def base_noise_name(noise: NoiseConfig) -> str:
 # b_w ("action magnitude"), 10 critics, clipped Q-learning False (critic_reduction="mean",
 # no entropy backup); MLP sizes from the observation/architecture table (3 x 256 Kinetix,
 # 3 x 128 Aloha and real, the image encoders live elsewhere). Discount 0.999 (per env step,
-# gamma^e per chunk) belongs to the rollout, not to SACConfig. DESIGN §9.
+# gamma^e per chunk) belongs to the rollout, not to SACConfig. docs/design.md section 9.
 PAPER_KINETIX_SAC = SACConfig(
     hidden=256, depth=3, num_critics=10, critic_reduction="mean", entropy_backup=False,
     actor_lr=1e-4, critic_lr=3e-4, temp_lr=3e-4, tau=0.005, init_temperature=1.0,
@@ -107,7 +107,7 @@ PAPER_ALOHA_SAC = dataclasses.replace(PAPER_KINETIX_SAC, hidden=128, utd=25, b_w
 PAPER_REAL_SAC = dataclasses.replace(PAPER_KINETIX_SAC, hidden=128, utd=20, b_w=0.5)
 
 # Warm-up noise: appendix Table "Hyperparameters used for initial offline data collection"
-# (tab:offline_hyperparameters). The table's N(0, 0.3) for Aloha is read as sigma = 0.3 (DESIGN §9).
+# (tab:offline_hyperparameters). The table's N(0, 0.3) for Aloha is read as sigma = 0.3 (docs/design.md section 9).
 # Warm-up transition counts (500 / 1000 / 1200) and offline steps (0 / 0 / 24k) belong to the
 # training loop's config.
 PAPER_KINETIX_NOISE = NoiseConfig(kind="repeated", warmup_sigma=1.0, warmup_clip=None)

@@ -1,4 +1,4 @@
-"""Residual RL baseline, pure pieces (DESIGN.md section 6; paper section 4, ResFiT-style).
+"""Residual RL baseline, pure pieces (docs/design.md section 6; paper section 4, ResFiT-style).
 
 `pi_rl` is a `sac.SACAgent` acting every env step on `(s_t, a_t)` (current state, base action) and
 outputting `a_res = b_w tanh(.)` with `b_w <= 0.1`; the env executes `a_t + a_res`, and the critic
@@ -19,7 +19,7 @@ MAX_RESIDUAL_B_W = 0.1
 
 # Appendix Table "Hyperparameters used for Residual RL" (tab:residual_hyperparameters): batch 256,
 # actor lr 1e-6, critic lr 1e-4, tau 0.005, 4 gradient steps per update, b_w 0.1, 10 critics,
-# clipped Q-learning False; the last actor layer starts at zero (DESIGN §6). Gamma 0.99 (per env
+# clipped Q-learning False; the last actor layer starts at zero (docs/design.md section 6). Gamma 0.99 (per env
 # step) belongs to the rollout. The actor is trained as ResFiT trains its residual policy: a
 # deterministic TD3-style actor with fixed Gaussian exploration noise of std 0.05 (and the same
 # target-smoothing noise), no entropy term. SAC's learned temperature cannot work here: its default

@@ -1,12 +1,12 @@
 """SAC core over pytrees: squashed-Gaussian actor, critic ensemble, learned temperature.
 
 `SACConfig.actor="deterministic"` turns the same agent into the TD3-style actor that ResFiT trains
-its residual policy with (DESIGN.md section 6): `a = b_w tanh(mean)`, exploration by fixed Gaussian
+its residual policy with (docs/design.md section 6): `a = b_w tanh(mean)`, exploration by fixed Gaussian
 noise of std `explore_std` (clipped at `noise_clip`, the action kept inside `[-b_w, b_w]`), the same
 smoothing noise on the critic target's next action, actor loss `-mean_E Q(s, a)`, and no entropy
 term or temperature (a bounded residual has no reachable entropy target).
 
-DESIGN.md section 5 (the `dsrl_pi0` reference defaults) and section 9 (paper tables). The agent is
+docs/design.md section 6 (the `dsrl_pi0` reference defaults) and section 9 (paper tables). The agent is
 an immutable pytree (`SACAgent`); `update(agent, batch, key) -> (agent, metrics)` is one pure,
 jitted gradient step (critic, then actor against the new critic, then temperature, then Polyak
 target update). Actions are `b_w * tanh(u)`; for DSRL the "actions" are the noise `w`.
@@ -36,7 +36,7 @@ Batch = dict[str, jax.Array]
 
 @dataclasses.dataclass(frozen=True)
 class SACConfig:
-    """Static SAC hyperparameters (hashable). Defaults: DESIGN §5 / paper Kinetix table."""
+    """Static SAC hyperparameters (hashable). Defaults: docs/design.md section 6 / paper Kinetix table."""
 
     hidden: int = 256
     """Width of every hidden layer (actor and critic)."""
@@ -71,7 +71,7 @@ class SACConfig:
     critic_layer_norm: bool = True
     """LayerNorm after every hidden layer of each critic head."""
     actor_zero_last: bool = False
-    """Start the actor's output layer at zero (residual RL, DESIGN §6)."""
+    """Start the actor's output layer at zero (residual RL, docs/design.md section 6)."""
     batch_size: int = 256
     """Minibatch size of one gradient step."""
     utd: float = 20
@@ -79,7 +79,7 @@ class SACConfig:
     fraction below 1 spreads the steps out (0.08: 2 per cycle of 25 per-step transitions); the
     loop rounds its steps per cycle to the nearest int, at least 1."""
     critic_scores: Literal["action", "executed"] = "action"
-    """What the critic scores: Q(obs, action), or for residual RL (DESIGN section 6) the executed
+    """What the critic scores: Q(obs, action), or for residual RL (docs/design.md section 6) the executed
     action: Q(s, a_base + a_res) where obs = (s, a_base) ends with the base action."""
     actor: Literal["gaussian", "deterministic"] = "gaussian"
     """`gaussian`: SAC's squashed Gaussian with a learned temperature. `deterministic`: the
@@ -92,7 +92,7 @@ class SACConfig:
     image_shape: tuple[int, int, int] | None = None
     """Pixel SAC: the shape `(H, W, C)` of each image the flat state holds (row-major, channels last,
     values in [0, 1]); None: an MLP on the flat state. Set with `image_offsets` by the training code
-    from the env's observation layout (`arli.train.sac_config`)."""
+    from the env's observation layout (`arli.loop.sac_config`)."""
     image_offsets: tuple[int, ...] = ()
     """Pixel SAC: where each image starts in the flat state (the current and the intermediate
     state's frames); they are stacked along channels for one CNN, the rest is a vector."""

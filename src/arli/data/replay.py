@@ -1,8 +1,8 @@
-"""Jittable, seeded ring buffer over pytrees of transitions (DESIGN.md section 5, warm-up + UTD).
+"""Jittable, seeded ring buffer over pytrees of transitions (docs/design.md section 6, warm-up + UTD).
 
 The buffer is an immutable pytree: `add` and `sample` are pure functions that return new values,
 so they compose with `jax.jit`, `jax.lax.scan` and `jax.vmap` (several seeds, one buffer each).
-Sampling always takes an explicit key (the DSRL reference sampled its buffer unseeded; DESIGN §5).
+Sampling always takes an explicit key (the DSRL reference sampled its buffer unseeded; docs/design.md section 6).
 Capacity is static: it is the leading dimension of every array in `data`. `add` and `sample` are
 jitted (cheap to call from host loops); they inline when used inside a larger jitted function.
 """

@@ -125,7 +125,7 @@ def sample_box_pose(seed: int) -> np.ndarray:
 
 @dataclasses.dataclass(frozen=True)
 class AlohaConfig:
-    """AlohaTransferCube as the paper runs it (DESIGN.md sections 7 and 9)."""
+    """AlohaTransferCube as the paper runs it (docs/design.md section 9)."""
 
     max_steps: int = 400
     """Episode length in 50 Hz steps; the step with `t >= max_steps` is a time-out (`truncated`)."""

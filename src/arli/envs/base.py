@@ -22,7 +22,8 @@ first; then the state vector), of size `view_dim`, and is finetuned by pixel SAC
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, ClassVar, Protocol
+import functools
+from typing import Any, Callable, ClassVar, Protocol
 
 import jax
 
@@ -97,15 +98,13 @@ def view_image_shape(env) -> tuple[int, int, int] | None:
 class HostEnv(Wrapper):
     """A pure-JAX env run as a host env (`host/<name>` in the registry): its jitted methods called one
     step at a time from Python, so everything a MuJoCo env goes through (the host engine's step
-    clocks, `arli.rollout.host`) can be checked against the jitted loop on the same task."""
+    clocks, `arli.loop.HostPrograms`) can be checked against the jitted loop on the same task."""
 
     env: Env
     host: ClassVar[bool] = True
 
     def _programs(self):
-        from arli.runtime.engine import env_programs  # the inner env's jitted (step, reset, hold_action)
-
-        return env_programs(self.env)
+        return env_programs(self.env)  # the inner env's jitted (step, reset, hold_action)
 
     def reset(self, key):
         return self._programs()[1](key)
@@ -115,3 +114,12 @@ class HostEnv(Wrapper):
 
     def hold_action(self, state):
         return self._programs()[2](state)
+
+
+@functools.lru_cache(maxsize=16)
+def env_programs(env: Env) -> tuple[Callable, Callable, Callable]:
+    """Jitted (step, reset, hold_action) of an env, compiled once per env (envs are hashable); a
+    host env (`env.host`, e.g. MuJoCo) keeps its own methods."""
+    if is_host(env):
+        return env.step, env.reset, env.hold_action
+    return jax.jit(env.step), jax.jit(env.reset), jax.jit(env.hold_action)

@@ -1,8 +1,8 @@
 """An environment seen through an observation delay, made Markov by the actions in flight.
 
 `DelayedObs(env, k)` observes `(s_{t-k}, a_{t-k:t})`: the state k steps ago and the k actions
-executed since (hold actions before the episode's first step), the "actions" RL state of DESIGN.md
-section 2 applied to a single-step policy. An expert trained on it acts without fresh feedback for
+executed since (hold actions before the episode's first step), the "actions" RL state of docs/design.md
+section 3 applied to a single-step policy. An expert trained on it acts without fresh feedback for
 k steps, so its future actions are predictable from a k-step-old state: demonstrations from it
 give a base policy whose chunks stay valid under inference delay. `current_obs(state)` is the
 undelayed `s_t` that such demonstrations record.

@@ -5,24 +5,15 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import platform
 import sys
-import time
 from pathlib import Path
 
 import jax
 import numpy as np
 
-from arli import checkpoint, presets, train
+from arli import checkpoint, loop, mdp, presets, procs, train
 from arli.envs import registry
-from arli.envs.base import is_host
 from arli.experiments import plots
-from arli.rollout import simulate as sim
-
-
-def machine() -> str:
-    """A short description of the machine a result came from."""
-    return f"{platform.machine()} {os.cpu_count()} cores, {platform.system()}, jax {jax.__version__} on {jax.default_backend()}"
 
 
 def stderr(x) -> float:
@@ -31,10 +22,10 @@ def stderr(x) -> float:
 
 
 def base_success_by_delay(cfg: presets.FinetuneConfig, delays, num_episodes: int, seed: int = 0,
-                          act_mode: sim.ActMode = "warmup") -> dict:
+                          act_mode: mdp.ActMode = "warmup") -> dict:
     """The base policy's success at each d (asynchronous naive, RTC, and synchronous execution),
     under the config's env action noise, noise parametrisation and first-chunk rule. `act_mode`
-    "warmup" (default) draws the noise as a finetuning run's warm-up does (`train.start_mode`, the
+    "warmup" (default) draws the noise as a finetuning run's warm-up does (`loop.start_mode`, the
     conditions finetuning starts from); "base" draws plain N(0, I)."""
     env = registry.make_env(cfg.env, cfg.env_action_noise)
     policy, _ = train.load_base_policy(cfg, env)
@@ -44,16 +35,9 @@ def base_success_by_delay(cfg: presets.FinetuneConfig, delays, num_episodes: int
         d_rl = min(cfg.timing.d_rl, d)
         for name, mode, rtc in [("async", "async", None), ("rtc", "async", cfg.rtc), ("sync", "sync", None)]:
             timing = dataclasses.replace(cfg.timing, d=d, d_rl=d_rl, mode=mode)
-            spec = sim.RolloutSpec(timing=timing, rl_state="naive", rtc=rtc, noise=cfg.noise, b_w=cfg.sac.b_w)
+            spec = mdp.RolloutSpec(timing=timing, rl_state="naive", rtc=rtc, noise=cfg.noise, b_w=cfg.sac.b_w)
             key = jax.random.fold_in(jax.random.PRNGKey(seed), d)
-            if is_host(env):  # the same episodes and keys, played by the host engine
-                from arli.rollout.host import HostPrograms
-
-                ev = HostPrograms(env, spec, policy, 1, 1, num_episodes, [seed], [1.0]).evaluate
-                row[name] = float(ev(policy, None, key[None], None, act_mode)[0])
-            else:
-                f = jax.jit(lambda p, k, spec=spec: sim.evaluate(env, spec, p, None, act_mode, k, num_episodes))
-                row[name] = float(f(policy, key))
+            row[name] = loop.evaluate_base(env, spec, policy, key, num_episodes, act_mode)
         out[str(d)] = row
     return out
 
@@ -64,22 +48,13 @@ def _exit_with_parent(parent: int, counter=None, cores: tuple[int, ...] = ()) ->
     i-th worker to start is pinned to `cores[i % len(cores)]`, before its XLA client exists: one
     single-core program per core runs a CPU's small GEMMs better than one program on two threads
     (results/kinetix/throughput.json)."""
-    import threading
-
     os.environ["ARLI_PROGRESS_PLAIN"] = "1"  # progress lines, not rich bars drawn over each other
     if cores and counter is not None:
         with counter.get_lock():
             i = counter.value
             counter.value += 1
         os.sched_setaffinity(0, {cores[i % len(cores)]})
-
-    def watch():
-        while True:
-            time.sleep(2.0)
-            if os.getppid() != parent:
-                os._exit(1)
-
-    threading.Thread(target=watch, daemon=True).start()
+    procs.exit_with_parent(parent)
 
 
 def _finetune_group(cfgs, run_dirs, resume: bool, progress: bool) -> list[dict]:
@@ -172,7 +147,7 @@ def summarise(benchmark: str, cfg: presets.FinetuneConfig, results: dict, base_b
     return {
         "benchmark": benchmark,
         "command": " ".join(["arli" if i == 0 else a for i, a in enumerate(sys.argv)]),
-        "machine": machine(),
+        "machine": checkpoint.machine(),
         "seeds": list(cfg.seeds),
         "env_steps": cfg.env_steps,
         "d": cfg.timing.d,

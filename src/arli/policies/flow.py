@@ -1,10 +1,10 @@
-"""Flow-matching action-chunk policy: encode / denoise / BC loss / save-load (DESIGN.md §3).
+"""Flow-matching action-chunk policy: encode / denoise / BC loss / save-load (docs/design.md section 4).
 
 Time convention (RTC Kinetix): `tau in [0, 1]`, `tau = 0` noise, `tau = 1` data,
 `x_tau = (1 - tau) w + tau A`; the network regresses `A - w`. Sampling is `K` Euler steps from
 `x_0 = w` with `dt = 1/K` at `tau_k = k/K`, a deterministic function of `(obs, w)`.
 The split `encode` (backbone, slow) / `denoise` (action expert, needs `w`) is what ARLI's timing
-uses (DESIGN.md §2). Models that run time the other way (pi0/openpi) flip it in their adapter.
+uses (docs/design.md section 2). Models that run time the other way (pi0/openpi) flip it in their adapter.
 """
 
 from __future__ import annotations
@@ -144,7 +144,7 @@ def time_features(tau: jax.Array) -> jax.Array:
 
 
 class FlowPolicy(nnx.Module):
-    """MLP backbone `encode` and MLP action expert `velocity` (DESIGN.md §3)."""
+    """MLP backbone `encode` and MLP action expert `velocity` (docs/design.md section 4)."""
 
     def __init__(self, config: FlowPolicyConfig, *, rngs: nnx.Rngs):
         c, act = config, ACTIVATIONS[config.activation]
@@ -184,7 +184,7 @@ class FlowPolicy(nnx.Module):
 def denoise(
     policy: FlowPolicy, context: jax.Array, w: jax.Array, guidance: rtc.Guidance | None = None
 ) -> jax.Array:
-    """K Euler steps from `x_0 = w` (DESIGN.md §3), RTC-guided if `guidance` (§4) -> `[H, A]`
+    """K Euler steps from `x_0 = w` (docs/design.md section 4), RTC-guided if `guidance` (§4) -> `[H, A]`
     (in the env's units: the flow's `action_loc` / `action_scale` are undone at the end, and RTC's
     target is brought into the flow's units first)."""
     K = policy.config.num_steps
@@ -330,7 +330,7 @@ def train_bc(
     progress: bool = True,
     on_epoch: Callable[[int, FlowPolicy], None] | None = None,
 ) -> tuple[FlowPolicy, list[float]]:
-    """BC by flow matching with Adam (DESIGN.md §3); returns (policy, per-epoch mean losses).
+    """BC by flow matching with Adam (docs/design.md section 4); returns (policy, per-epoch mean losses).
 
     `mask [N, H]` marks the chunk positions that hold real actions (None: all); the others are left
     out of the loss (`bc_loss`). `lr_decay` decays the learning rate by a cosine to 1% of `lr` over

@@ -1,4 +1,4 @@
-"""Real-time chunking (RTC): inference-time inpainting guidance for flow policies (DESIGN.md §4).
+"""Real-time chunking (RTC): inference-time inpainting guidance for flow policies (docs/design.md section 4).
 
 Conventions (the RTC Kinetix ones, shared with `policies/flow.py`): flow time `tau in [0, 1]`,
 `tau = 0` is noise and `tau = 1` is data; `H` is the chunk length, `d` the inference delay in
@@ -29,7 +29,8 @@ guided, never overwritten.
 
 from __future__ import annotations
 
-from typing import Callable
+import dataclasses
+from typing import Callable, Literal
 
 import jax
 import jax.numpy as jnp
@@ -39,6 +40,18 @@ from flax import struct
 SCHEDULES = ("exp", "linear", "hard")
 
 
+@dataclasses.dataclass(frozen=True)
+class RTCConfig:
+    """Real-time chunking guidance during denoising (docs/design.md section 4)."""
+
+    schedule: Literal["exp", "linear", "hard"] = "exp"
+    """Prefix-weight schedule (`exp` is the paper's soft masking)."""
+    beta: float = 5.0
+    """Maximum guidance weight (5 Kinetix, 10 Aloha/real)."""
+    end: int | None = None
+    """Where the prefix weights reach 0 (default H - e)."""
+
+
 def _is_concrete_int(v) -> bool:
     return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
 
@@ -46,7 +59,7 @@ def _is_concrete_int(v) -> bool:
 def prefix_weights(
     H: int, d: int | jax.Array, e: int | jax.Array, schedule: str = "exp", end=None
 ) -> jax.Array:
-    """RTC prefix weights `W [H]` (DESIGN.md §4; RTC paper soft masking); `end = H - e` by default.
+    """RTC prefix weights `W [H]` (docs/design.md section 4; RTC paper soft masking); `end = H - e` by default.
 
     `H` and `schedule` are static; `d`, `e`, `end` may be traced (e.g. a vmapped delay ablation),
     in which case only the static checks run.
@@ -94,7 +107,7 @@ def guidance_weight(tau: float | jax.Array, beta: float) -> jax.Array:
 
 @struct.dataclass
 class Guidance:
-    """RTC inpainting target for one chunk (DESIGN.md §4).
+    """RTC inpainting target for one chunk (docs/design.md section 4).
 
     `target` and `weights` are pytree leaves (vmappable per example); `beta` is a static,
     hashable field, so a different `beta` compiles a new program and a jitted sampler never sees
@@ -112,7 +125,7 @@ def guided_velocity(
     tau: float | jax.Array,
     guidance: Guidance,
 ) -> jax.Array:
-    """RTC guided velocity `v + lambda(tau) J_xhat^T (W * (Y - xhat))`, one vjp (DESIGN.md §4)."""
+    """RTC guided velocity `v + lambda(tau) J_xhat^T (W * (Y - xhat))`, one vjp (docs/design.md section 4)."""
 
     def denoised(x_):  # xhat = x + (1 - tau) v(x): one-step estimate of the clean chunk
         v_ = velocity_fn(x_)

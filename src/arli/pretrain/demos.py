@@ -3,7 +3,7 @@
 The one chunker of the project: Kinetix expert demonstrations (below) and the toy task's scripted
 ones (`arli.pretrain.toy`) are cut by `build_dataset`.
 
-The RTC Kinetix pipeline (DESIGN.md section 3): roll the RL expert's deterministic (mean) action in
+The RTC Kinetix pipeline (docs/design.md section 4): roll the RL expert's deterministic (mean) action in
 many vmapped envs with Gaussian action noise 0.1 in the env (`KinetixConfig(action_noise=0.1)`),
 and regress chunks of the expert's own (clean) actions: the chunk at step t holds the actions the
 expert chose at t..t+H-1 in the same episode.
@@ -230,7 +230,7 @@ def varying_features(obs: np.ndarray) -> list[int]:
     """Indices of the observation features that take more than one value in `obs` [N, O].
 
     A fixed level's symbolic observation holds many entries that never change (padding slots,
-    static geometry); the CPU presets drop them from pi_rl's input (DESIGN.md section 10).
+    static geometry); the CPU presets drop them from pi_rl's input (docs/design.md section 9).
     """
     obs = np.asarray(obs)
     return np.nonzero((obs != obs[:1]).any(axis=0))[0].tolist()

@@ -2,7 +2,7 @@
 
 `arli pretrain kinetix/<level>` runs the stages in order and skips any stage whose output already
 exists in the work directory, so an interrupted pipeline continues where it stopped. Differences
-from the RTC pipeline (DESIGN.md section 3): a PPO expert (no RPO) for a few million steps instead
+from the RTC pipeline (docs/design.md section 4): a PPO expert (no RPO) for a few million steps instead
 of 65M that acts on a 4-step-old observation plus the 4 actions in flight (`expert_obs_delay`; a
 plain expert on `l/mjc_swimmer` solves 1.0 undelayed but 0.26 with one step of observation delay,
 and its BC chunks fail at d >= 2), on l/mjc_walker a dense distance reward at scale 1.0 instead of the

@@ -3,7 +3,7 @@
 One jitted `iteration(runner) -> (runner, metrics)`: a `lax.scan` over `num_steps` of `num_envs`
 vmapped envs (auto-reset inside the scan), GAE, then `update_epochs` x `num_minibatches` clipped
 PPO steps (Schulman et al. 2017; PureJaxRL `ppo_continuous_action.py`). A Python loop around it
-logs every iteration. DESIGN.md section 10: 2x256 tanh MLPs, 256 envs x 64 steps, gamma 0.995,
+logs every iteration. docs/design.md section 9: 2x256 tanh MLPs, 256 envs x 64 steps, gamma 0.995,
 GAE 0.9, the package's dense distance reward on (`KinetixConfig(dense_reward=True)`) solves
 `l/mjc_swimmer` in ~3M steps on 2 CPU cores.
 
@@ -13,7 +13,7 @@ the log-probability is of, the env receives it clipped to `[env.action_low, env.
 `V(s_T)` of the real last observation (evaluated before the auto-reset), not the reset one.
 
 If `jax.device_count() > 1` (e.g. `XLA_FLAGS=--xla_force_host_platform_device_count=2` on a
-2-core CPU, ~2x faster there, DESIGN section 10) the env batch is sharded over the devices. A
+2-core CPU, ~2x faster there, docs/design.md section 9) the env batch is sharded over the devices. A
 run is reproducible for a seed at the device count it ran on; sharding changes the order of the
 reductions over the env batch, so one and two devices give different experts; the number of CPU
 cores the process may use does not change it (`benchmarks/ppo_device_probe.py`).
@@ -46,11 +46,11 @@ VERSION = 1
 
 @dataclasses.dataclass(frozen=True)
 class PPOConfig:
-    """PPO hyperparameters (DESIGN.md section 10 defaults)."""
+    """PPO hyperparameters (docs/design.md section 9 defaults)."""
 
     total_timesteps: int = 6_291_456
     """Env steps to train for (rounded down to whole iterations of num_envs * num_steps; the default
-    is 384 iterations, the 6.3M steps of DESIGN section 10)."""
+    is 384 iterations, the 6.3M steps of docs/design.md section 9)."""
     num_envs: int = 256
     """Parallel (vmapped) envs."""
     num_steps: int = 64

@@ -42,7 +42,7 @@ def train_toy_base(
     seed: int = 0, num_envs: int = 256, episodes: int = 8, epochs: int = 20, H: int = 8,
     hidden: int = 128, depth: int = 3, progress: bool = True,
 ) -> tuple[flow.FlowPolicy, dict]:
-    """Demonstrations from the noisy scripted expert, then flow-matching BC (DESIGN.md section 3)."""
+    """Demonstrations from the noisy scripted expert, then flow-matching BC (docs/design.md section 4)."""
     env = ToyEnv()
     obs, actions, dones, expert_success = toy_demonstrations(env, seed, num_envs, episodes)
     hold = np.zeros(env.action_dim, np.float32)

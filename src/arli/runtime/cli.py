@@ -6,16 +6,16 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import sys
 from pathlib import Path
 from typing import Annotated, Literal, Union
 
 import tyro
 
-from arli.config import ConfigError, Timing
-from arli.envs import registry
-from arli.policies import flow
-from arli.rollout import simulate as sim
+from arli.config import ConfigError
+from arli.policies.rtc import RTCConfig
 from arli.runtime import online as online_
+from arli.runtime import realtime, session
 
 
 @dataclasses.dataclass(frozen=True)
@@ -34,25 +34,21 @@ class Serve:
     """Added to every encode call: emulates a VLA backbone (80 ms at 50 Hz is d = 4)."""
     max_contexts_per_client: int = 32
     """Backbone contexts kept per client (least recently used dropped first)."""
-
-
-def load_backend(env: str, base_policy: str | None, backbone_latency_ms: float):
-    """The in-process backend of a task's base policy, slowed down if asked."""
-    from arli.runtime.protocol import FlowBackend, SlowBackend
-
-    path = registry.base_policy_path(env, base_policy)
-    policy, _ = flow.load_policy(path)
-    backend = FlowBackend(policy, name=path.name)
-    return SlowBackend(backend, encode_ms=backbone_latency_ms) if backbone_latency_ms else backend
+    api_key: str | None = None
+    """Require `Authorization: Api-Key <key>` from every client (openpi-client's `api_key`)."""
 
 
 def serve(args: Serve) -> None:
     """Serve until interrupted."""
-    from arli.runtime.server import PolicyServer, ServerConfig
+    from arli.runtime.server import PolicyServer, ServerConfig, check_port_free
 
-    backend = load_backend(args.env, args.base_policy, args.backbone_latency_ms)
+    try:
+        check_port_free(args.host, args.port)  # before the warm-up, which takes a while
+    except OSError as err:
+        raise ConfigError(str(err)) from None
+    backend = session.local_backend(args.env, args.base_policy, args.backbone_latency_ms)
     backend.warmup(5.0)
-    server = PolicyServer(backend, ServerConfig(host=args.host, port=args.port,
+    server = PolicyServer(backend, ServerConfig(host=args.host, port=args.port, api_key=args.api_key,
                                                 max_contexts_per_client=args.max_contexts_per_client))
     print(f"serving {backend.metadata.name} (H={backend.metadata.H}, A={backend.metadata.action_dim}) "
           f"on ws://{args.host}:{args.port}")
@@ -63,16 +59,8 @@ def serve(args: Serve) -> None:
 class RobotArgs:
     """Run the engine at the wall clock against a simulated robot; print (and write) the timing report."""
 
-    env: str = "kinetix/l/mjc_swimmer"
-    """Task the simulated robot runs."""
-    env_action_noise: float = 0.0
-    """Gaussian action noise of a Kinetix level (RTC's benchmark: 0.1)."""
-    robot: str | None = None
-    """`module:factory` of a LeRobot robot (`arli.runtime.lerobot`) driven instead of the simulated --env."""
-    base_policy: str | None = None
-    """A flow policy file (default: the one shipped for --env); unused with --server."""
-    server: str | None = None
-    """`host:port` of an `arli serve` (default: the policy in this process)."""
+    session: tyro.conf.OmitArgPrefixes[session.Session] = session.Session()
+    """The robot (simulated --env or a LeRobot --robot), the base policy (in process or --server) and the seed."""
     rate_hz: float = 50.0
     """Control rate in Hz."""
     duration_s: float = 10.0
@@ -89,51 +77,38 @@ class RobotArgs:
     """RTC guidance towards the committed actions."""
     rl_state: Literal["naive", "actions", "state", "full"] = "full"
     """What pi_rl sees (ARLI: full)."""
-    backbone_latency_ms: float = 0.0
-    """Added to every encode of the in-process policy: emulates a VLA backbone."""
     out: str | None = None
     """Write the report as JSON to this file."""
-    seed: int = 0
-    """Seed of the robot's env and of pi_rl's noise."""
 
 
 def robot(args: RobotArgs) -> dict:
     """Calibrate d and d_rl, run for --duration-s, print the report."""
-    from arli.runtime import realtime
-    from arli.runtime.robot import SimulatedRobot
-
-    if args.robot:
-        from arli.runtime import lerobot
-
-        bot = lerobot.load(args.robot)
-    else:
-        bot = SimulatedRobot(registry.make_env(args.env, args.env_action_noise), seed=args.seed)
-    if args.server:
-        from arli.runtime.client import PolicyClient, RemoteBackend
-
-        host, _, port = args.server.rpartition(":")
-        if not host or not port.isdigit():
-            raise ConfigError(f"--server must be host:port, got {args.server!r}")
-        backend = RemoteBackend(PolicyClient(host, int(port)))
-    else:
-        backend = load_backend(args.env, args.base_policy, args.backbone_latency_ms)
-    m = backend.metadata
-    if m.obs_shape != (bot.obs_dim,) or m.action_dim != bot.action_dim:
-        raise ConfigError(f"the policy takes obs {m.obs_shape} and gives {m.action_dim} actions; the robot "
-                          f"({args.robot or args.env}) has obs ({bot.obs_dim},) and {bot.action_dim}; pass the "
-                          f"matching --base-policy, --env or --robot")
-    # d and d_rl are placeholders here: the runtime measures them (or takes --d/--d-rl)
-    timing = Timing(H=m.H, e=args.e, d=min(args.e, m.H - args.e), d_rl=0)
-    spec = sim.RolloutSpec(timing=timing, rl_state=args.rl_state, rtc=sim.RTCConfig() if args.rtc else None)
-    config = realtime.RealtimeConfig(rate_hz=args.rate_hz, duration_s=args.duration_s, d=args.d, d_rl=args.d_rl,
-                                     margin_ticks=args.margin_ticks, seed=args.seed)
-    report, _ = realtime.run(bot, backend, spec, config)
-    report["backend"] = f"server {args.server}" if args.server else "in-process"
-    report["backbone_latency_ms"] = args.backbone_latency_ms
+    s = args.session
+    failure = None
+    started = lambda rt: print(f"[arli robot] d={rt.T.d}, d_rl={rt.T.d_rl} at {args.rate_hz:g} Hz "
+                               f"({'given' if args.d is not None else 'measured'}); running for {args.duration_s:g} s",
+                               file=sys.stderr, flush=True)
+    try:
+        report, _ = session.run(s, e=args.e, rl_state=args.rl_state, rtc=RTCConfig() if args.rtc else None,
+                                rate_hz=args.rate_hz, duration_s=args.duration_s, d=args.d, d_rl=args.d_rl,
+                                margin_ticks=args.margin_ticks, hooks=realtime.Hooks(on_start=started))
+    except RuntimeError as err:  # the run ended early: its report is still written
+        if getattr(err, "report", None) is None:
+            raise
+        report, failure = err.report, str(err)
+    report["backend"] = f"server {s.server}" if s.server else "in-process"
+    report["backbone_latency_ms"] = s.backbone_latency_ms
+    if failure:
+        report["failure"] = failure
     print(json.dumps({k: v for k, v in report.items() if k != "calibration"}, indent=1))
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(report, indent=1) + "\n")
+    if failure or report.get("server_lost_at_end"):
+        why = failure or f"the policy server {s.server} did not come back ({report['server_outages'][-1]['error']})"
+        print(f"arli robot: {why}; the robot held from then on" + (f"; report in {args.out}" if args.out else ""),
+              file=sys.stderr)
+        sys.exit(3)
     return report
 
 

@@ -2,9 +2,11 @@
 
 `PolicyClient` is a synchronous websocket connection: the metadata message is read on connect,
 then `infer(obs)` / `encode(obs)` / `denoise(context, w, guidance)` each send one msgpack request
-and wait for its reply (an error reply raises `ServerError`). `RemoteBackend` puts it behind the
-runtime's base-policy protocol, so the engine runs the same against a policy in this process or in
-another one.
+and wait for its reply (an error reply raises `ServerError`). A connection that drops, or a reply
+that takes longer than `timeout_s`, raises `ConnectionLost`; `reconnect()` opens a new connection
+(the server's contexts of the old one are gone) and checks the server still serves the same
+policy. `RemoteBackend` puts it behind the runtime's base-policy protocol, so the engine runs the
+same against a policy in this process or in another one.
 """
 
 from __future__ import annotations
@@ -20,10 +22,10 @@ import websockets.sync.client as ws_client
 
 from arli.policies import rtc
 from arli.runtime import wire
-from arli.runtime.protocol import PolicyMetadata
+from arli.policies.protocol import BackendError, PolicyMetadata
 
 
-class ServerError(RuntimeError):
+class ServerError(BackendError):
     """The server answered a request with an error reply."""
 
     def __init__(self, kind: str, message: str, server_timing: dict | None = None):
@@ -31,35 +33,66 @@ class ServerError(RuntimeError):
         self.kind, self.message, self.server_timing = kind, message, server_timing or {}
 
 
+class ConnectionLost(ConnectionError):
+    """The connection to the policy server dropped, or a reply did not come within the timeout."""
+
+
 class PolicyClient:
     """One connection to a policy server (module docstring)."""
 
-    def __init__(self, host: str = "127.0.0.1", port: int = 8000, timeout_s: float = 30.0, connect_timeout_s: float = 10.0):
+    def __init__(self, host: str = "127.0.0.1", port: int = 8000, timeout_s: float = 30.0, connect_timeout_s: float = 10.0,
+                 api_key: str | None = None):
         self.uri = host if host.startswith("ws") else f"ws://{host}:{port}"
-        self.timeout_s = timeout_s
+        self.timeout_s, self.connect_timeout_s, self.api_key = timeout_s, connect_timeout_s, api_key
         self._stack = contextlib.ExitStack()
-        deadline = time.monotonic() + connect_timeout_s
+        self.last_timing: dict = {}
+        self._connect(connect_timeout_s)
+        self.metadata = PolicyMetadata.from_dict(self.server_metadata)
+
+    def _connect(self, timeout_s: float) -> None:
+        headers = {"Authorization": f"Api-Key {self.api_key}"} if self.api_key else None
+        deadline = time.monotonic() + timeout_s
         while True:
             try:
-                conn = ws_client.connect(self.uri, compression=None, max_size=None, open_timeout=connect_timeout_s)
+                conn = ws_client.connect(self.uri, compression=None, max_size=None, open_timeout=timeout_s,
+                                         additional_headers=headers)
                 self._ws = self._stack.enter_context(conn)
                 break
-            except (ConnectionRefusedError, OSError) as err:
+            except websockets.InvalidStatus as err:  # the server answered, but refused the websocket
+                raise ConnectionError(f"{self.uri} refused the connection: HTTP {err.response.status_code} "
+                                      f"{err.response.body.decode(errors='replace').strip()}") from None
+            except (ConnectionRefusedError, OSError, websockets.InvalidHandshake) as err:
                 if time.monotonic() > deadline:
-                    raise ConnectionError(f"no policy server at {self.uri} after {connect_timeout_s} s ({err}); "
+                    raise ConnectionError(f"no policy server at {self.uri} after {timeout_s:g} s ({err}); "
                                           "start one with `arli serve`") from err
                 time.sleep(0.2)
-        first = self._ws.recv(timeout=timeout_s)
+        first = self._ws.recv(timeout=self.timeout_s)
         if isinstance(first, str):
             raise ConnectionError(f"{self.uri} sent text before its metadata: {first[:200]}")
         self.server_metadata: dict = wire.unpack(first)
-        self.metadata = PolicyMetadata.from_dict(self.server_metadata)
-        self.last_timing: dict = {}
+
+    def reconnect(self, timeout_s: float | None = None) -> None:
+        """A new connection (ConnectionError if none within `timeout_s`, default `connect_timeout_s`);
+        a ConnectionError too if the server now serves a policy of other shapes."""
+        self.close()
+        self._stack = contextlib.ExitStack()
+        self._connect(self.connect_timeout_s if timeout_s is None else timeout_s)
+        now = PolicyMetadata.from_dict(self.server_metadata)
+        if (now.H, now.action_dim, now.obs_shape, now.noise_shape) != (
+                self.metadata.H, self.metadata.action_dim, self.metadata.obs_shape, self.metadata.noise_shape):
+            raise ConnectionError(f"{self.uri} now serves another policy ({now}); it served {self.metadata}")
 
     def call(self, request: dict) -> dict:
-        """Send one request, return its reply (ServerError on an error reply)."""
-        self._ws.send(wire.pack(request))
-        reply = self._ws.recv(timeout=self.timeout_s)
+        """Send one request, return its reply (ServerError on an error reply, ConnectionLost when the
+        connection drops or the reply takes longer than `timeout_s`)."""
+        try:
+            self._ws.send(wire.pack(request))
+            reply = self._ws.recv(timeout=self.timeout_s)
+        except TimeoutError:
+            self.close()  # a late reply would answer the next request: this connection is done
+            raise ConnectionLost(f"no reply from {self.uri} within {self.timeout_s:g} s") from None
+        except (websockets.ConnectionClosed, OSError) as err:
+            raise ConnectionLost(f"lost the connection to {self.uri} ({type(err).__name__}: {err})") from None
         if isinstance(reply, str):
             try:
                 err = json.loads(reply)
@@ -124,6 +157,10 @@ class RemoteBackend:
     def denoise(self, context: int, w: np.ndarray, guidance: rtc.Guidance | None = None) -> np.ndarray:
         """Action expert on the server -> chunk `[H, A]`."""
         return self.client.denoise(context, w, guidance)
+
+    def reconnect(self, timeout_s: float | None = None) -> None:
+        """Connect again after a `ConnectionLost` (the server's contexts are gone; encode again)."""
+        self.client.reconnect(timeout_s)
 
     def warmup(self, beta: float | None = None) -> None:
         """One round trip of every call (the server compiles on its first ones)."""

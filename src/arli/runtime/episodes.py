@@ -1,5 +1,5 @@
 """Recorded episodes of the online actor: one file per episode, the learner's source of truth
-(DESIGN.md sections 2 and 8).
+(docs/design.md sections 3 and 7).
 
 On-disk format (`FORMAT = "arli-episode"`, `VERSION = 1`): `<run_dir>/episodes/<index:06d>.npz`, a
 NumPy `.npz` archive written atomically (temporary file + `os.replace`, so a reader never sees half a

@@ -1,4 +1,4 @@
-"""How the online actor talks to its learner (DESIGN.md section 8): a local process over a pipe, or
+"""How the online actor talks to its learner (docs/design.md section 7): a local process over a pipe, or
 a Ray actor. Both handles have the same methods: `start(obs_dim, w_dim)`, `wait_ready(timeout_s)`
 (the learner's first publication, once it has opened its checkpoint, added the recorded episodes
 and compiled), `poll()` (the newest publication or None, never blocking the inference worker),
@@ -27,7 +27,7 @@ from pathlib import Path
 
 import jax
 
-from arli import checkpoint
+from arli import checkpoint, procs
 from arli.runtime import learner as L
 
 
@@ -62,7 +62,7 @@ def local_learner_main(cfg: L.LearnerConfig, run_dir: str, obs_dim: int, w_dim: 
                        parent_pid: int, jax_cache_dir: str | None) -> None:
     """Entry point of the local learner process: open its checkpoint, add new episodes, compile,
     send hello, train until `stop_event` (then add what was recorded and checkpoint)."""
-    L.exit_with_parent(parent_pid)
+    procs.exit_with_parent(parent_pid)
     L.yield_cpu(cfg)
     if jax_cache_dir:
         jax.config.update("jax_compilation_cache_dir", jax_cache_dir)

@@ -1,5 +1,5 @@
 """Success labels for online episodes: from the environment, a Python callable, or a key press
-(DESIGN.md section 8).
+(docs/design.md section 7).
 
 A labeler looks at each observation the control loop reads and answers True (success: the episode
 ends now), False (failure: it ends now) or None (go on). `LabeledRobot` puts one in front of any

@@ -1,5 +1,5 @@
-"""The online learner: noise-space SAC updates on the episodes the actor records (DESIGN.md sections
-5 and 8).
+"""The online learner: noise-space SAC updates on the episodes the actor records (docs/design.md
+sections 6 and 7).
 
 The recorded episodes (`arli.runtime.episodes`, one atomic file each) are the source of truth; the
 learner's replay buffer is a cache of them. It polls `<run_dir>/episodes/`, adds every episode it
@@ -40,11 +40,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from arli import checkpoint
+from arli import checkpoint, mdp
 from arli.agents import dsrl, sac
 from arli.config import ConfigError
 from arli.data import replay
-from arli.rollout import simulate as sim
 from arli.runtime import episodes
 
 PHASES = ("warmup", "offline", "online")
@@ -52,7 +51,7 @@ PHASES = ("warmup", "offline", "online")
 
 @dataclasses.dataclass(frozen=True)
 class LearnerConfig:
-    """How the online learner trains pi_rl (defaults: the paper's real-world table, DESIGN.md section 9)."""
+    """How the online learner trains pi_rl (defaults: the paper's real-world table, docs/design.md section 9)."""
 
     sac: sac.SACConfig = dsrl.PAPER_REAL_SAC
     """Noise-space SAC hyperparameters (real world: 3 x 128, 10 critics, UTD 20, b_w 0.5)."""
@@ -142,7 +141,7 @@ def blocks(n: int) -> list[tuple[int, int]]:
 def example_transition(obs_dim: int, w_dim: int) -> dict:
     """One zero transition of the latent MDP (the buffer's row layout)."""
     z = lambda *s: jnp.zeros(s, jnp.float32)
-    return sim.make_transition(z(obs_dim), z(w_dim), z(), z(), z(), z(obs_dim))
+    return mdp.make_transition(z(obs_dim), z(w_dim), z(), z(), z(), z(obs_dim))
 
 
 def actor_leaves(agent: sac.SACAgent) -> list[np.ndarray]:
@@ -218,6 +217,7 @@ class Learner:
         self.progress = Progress(**{**meta["progress"], "episodes": list(meta["progress"]["episodes"])})
         self._seen = set(self.progress.episodes)
         self.restored = meta
+        self._t0, self._steps0 = time.monotonic(), self.progress.gradient_steps  # the rate counts this session's steps
         return True
 
     # ---- data ----------------------------------------------------------------------------------
@@ -339,17 +339,6 @@ def yield_cpu(cfg: LearnerConfig) -> None:
         os.nice(cfg.nice)
     if cfg.cores:
         os.sched_setaffinity(0, set(cfg.cores))
-
-
-def exit_with_parent(parent: int) -> None:
-    """Exit this process when the process that started it is gone (no orphaned learner)."""
-    def watch():
-        while True:
-            time.sleep(1.0)
-            if os.getppid() != parent:
-                os._exit(1)
-
-    threading.Thread(target=watch, name="arli-parent-watch", daemon=True).start()
 
 
 class RayLearner:

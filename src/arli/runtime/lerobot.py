@@ -1,4 +1,4 @@
-"""LeRobot robots behind arli's robot protocol (DESIGN.md section 8).
+"""LeRobot robots behind arli's robot protocol (docs/design.md section 7).
 
 LeRobot (huggingface/lerobot) drives hardware through its `Robot` class: `observation_features` and
 `action_features` name every motor (`"shoulder_pan.pos": float`) and camera (`"front": (h, w, 3)`),

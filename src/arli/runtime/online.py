@@ -1,9 +1,9 @@
-"""Online RL at the wall clock: the robot loop as actor, SAC in a learner process (DESIGN.md section 8).
+"""Online RL at the wall clock: the robot loop as actor, SAC in a learner process (docs/design.md section 7).
 
 The actor is `arli.runtime.realtime` against a robot (here `SimulatedRobot`, behind a success
 `LabeledRobot`): its inference worker chooses every chunk's noise `w` with warm-up noise until the
 learner publishes pi_rl, then with pi_rl. Between two decisions, never during one, it takes the
-learner's newest publication (`OnlineRuntime.between_decisions`), so each chunk is decided by one
+learner's newest publication (`OnlineActor.before_decision`, a hook of the runtime), so each chunk is decided by one
 set of parameters, recorded as the decision's `param_version`. Every episode is written atomically
 to `<run_dir>/episodes/` (`arli.runtime.episodes`) by a writer thread, off the control loop.
 
@@ -41,8 +41,10 @@ from arli.agents import dsrl, sac
 from arli.agents.dsrl import NoiseConfig
 from arli.config import ConfigError, Timing
 from arli.methods import get_method
-from arli.rollout import simulate as sim
+from arli import mdp
+from arli.policies.rtc import RTCConfig
 from arli.runtime import episodes, learner as L, realtime
+from arli.runtime import session as session_
 from arli.runtime.handles import LocalLearner, RayLearnerHandle
 from arli.runtime.labels import LabeledRobot, make_labeler
 from arli.runtime.robot import Observation
@@ -50,7 +52,7 @@ from arli.runtime.robot import Observation
 
 @dataclasses.dataclass(frozen=True)
 class OnlineConfig:
-    """One online run on a robot (defaults: the paper's real-world learner table, DESIGN.md section 9)."""
+    """One online run on a robot (defaults: the paper's real-world learner table, docs/design.md section 9)."""
 
     env: str = "kinetix/l/mjc_swimmer"
     """Task the simulated robot runs."""
@@ -68,7 +70,7 @@ class OnlineConfig:
     """How pi_rl acts (arli.methods): sync DSRL, async DSRL (+RTC), ARLI and its ablations."""
     rl_obs: Literal["all", "varying"] = "all"
     """Observation features pi_rl and the critic see: all, or only those that vary over the base
-    policy's demonstrations (recorded in its file; the CPU pruning of DESIGN.md section 10)."""
+    policy's demonstrations (recorded in its file; the CPU pruning of docs/design.md section 9)."""
     e: int = 4
     """Execute horizon (actions used per chunk); H comes from the base policy."""
     d: int | None = None
@@ -81,11 +83,11 @@ class OnlineConfig:
     """Wall-clock length of this session after calibration, in seconds."""
     margin_ticks: int = 1
     """Ticks added to the measured delays."""
-    calibration_calls: int = 20
+    calibration_calls: int = 100
     """Inference calls timed to measure d and d_rl."""
     noise: NoiseConfig = dsrl.PAPER_REAL_NOISE
     """Noise parametrisation and warm-up noise (real world: N(0, 1) clipped to +-0.5)."""
-    rtc: sim.RTCConfig = sim.RTCConfig("exp", 10.0)
+    rtc: RTCConfig = RTCConfig("exp", 10.0)
     """RTC guidance of the *_rtc methods (real world: beta 10)."""
     reward: Literal["dsrl", "sum"] = "dsrl"
     """Latent-MDP reward: dsrl (-1 per chunk, 0 at success) or the summed env reward."""
@@ -143,17 +145,17 @@ PRESETS: dict[str, OnlineConfig] = {
     # The same learner recipe on the simulated Kinetix swimmer (shipped policy, H 8, e 4) with the
     # env's action noise 0.1 and an emulated 40 ms backbone (d = 4 measured at 50 Hz); the benchmark's setting.
     "kinetix_real": OnlineConfig(env="kinetix/l/mjc_swimmer", env_action_noise=0.1, backbone_latency_ms=40.0, e=4,
-                                 rtc=sim.RTCConfig("exp", 5.0)),
-    # kinetix_real sized for a 2-core CPU (DESIGN.md section 10): 2 critics and UTD 4 (12.5
+                                 rtc=RTCConfig("exp", 5.0)),
+    # kinetix_real sized for a 2-core CPU (docs/design.md section 9): 2 critics and UTD 4 (12.5
     # transitions/s need 50 gradient steps/s), 600 warm-up transitions and 2,400 offline steps (the
     # real-world table's 20 steps per warm-up transition cut to UTD 4); the actor on one core, the
     # learner on the other.
     "kinetix_real_cpu": OnlineConfig(env="kinetix/l/mjc_swimmer", env_action_noise=0.1, backbone_latency_ms=40.0, e=4,
-                                     rtc=sim.RTCConfig("exp", 5.0), split_cores=True,
+                                     rtc=RTCConfig("exp", 5.0), split_cores=True,
                                      learner=L.LearnerConfig(sac=dataclasses.replace(dsrl.PAPER_REAL_SAC, num_critics=2, utd=4),
                                                              warmup_transitions=600, offline_steps=2400)),
     # Seconds on the toy task: tiny nets, 16 warm-up transitions, 20 offline steps.
-    "debug_toy": OnlineConfig(env="toy", e=4, d=4, d_rl=1, duration_s=6.0, rtc=sim.RTCConfig("exp", 5.0),
+    "debug_toy": OnlineConfig(env="toy", e=4, d=4, d_rl=1, duration_s=6.0, rtc=RTCConfig("exp", 5.0),
                               learner=L.LearnerConfig(sac=_DEBUG_SAC, warmup_transitions=16, offline_steps=20,
                                                       buffer_capacity=10_000, block_steps=4, checkpoint_every_s=2.0,
                                                       log_every_s=1.0)),
@@ -176,16 +178,11 @@ def get_preset(name: str) -> OnlineConfig:
     return PRESETS[name]
 
 
-def online_spec(cfg: OnlineConfig, H: int, rl_features: tuple[int, ...] | None = None) -> sim.RolloutSpec:
+def online_spec(cfg: OnlineConfig, H: int, rl_features: tuple[int, ...] | None = None) -> mdp.RolloutSpec:
     """The method's rollout spec with placeholder delays (the wall clock measures or sets them)."""
-    m = get_method(cfg.method)
-    if m.mode == "async" and cfg.e >= H:
-        raise ConfigError(f"e={cfg.e} leaves no room for a delay in a chunk of H={H} (async needs d + e <= H with d >= 1); "
-                          f"lower --e below {H} or use a base policy with longer chunks (the paper's real-world H is 50)")
-    d0 = 0 if m.mode == "sync" else min(cfg.e, H - cfg.e)
-    timing = Timing(H=H, e=cfg.e, d=d0, d_rl=0, mode=m.mode)
-    return sim.RolloutSpec(timing=timing, rl_state=m.rl_state, rtc=cfg.rtc if m.rtc else None, noise=cfg.noise,
-                           reward=cfg.reward, gamma=cfg.gamma, b_w=cfg.learner.sac.b_w, rl_features=rl_features)
+    return mdp.method_spec(cfg.method, Timing.placeholder(H, cfg.e, get_method(cfg.method).mode), rtc=cfg.rtc,
+                           noise=cfg.noise, reward=cfg.reward, gamma=cfg.gamma, b_w=cfg.learner.sac.b_w,
+                           rl_features=rl_features)
 
 
 def rl_features(cfg: OnlineConfig) -> tuple[int, ...] | None:
@@ -196,11 +193,7 @@ def rl_features(cfg: OnlineConfig) -> tuple[int, ...] | None:
     from arli.policies import flow
 
     _, meta = flow.load_policy(registry.base_policy_path(cfg.env, cfg.base_policy))
-    features = (meta or {}).get("obs_varying_features")
-    if not features:
-        raise ConfigError(f"rl_obs='varying' needs the base policy's 'obs_varying_features' metadata, which "
-                          f"{cfg.base_policy or cfg.env!r} lacks; rebuild it with `arli pretrain` or pass --rl-obs all")
-    return tuple(int(i) for i in features)
+    return mdp.rl_features(cfg.rl_obs, meta, cfg.base_policy or cfg.env)
 
 
 def _flat(d: dict, prefix: str = "") -> dict:
@@ -241,11 +234,9 @@ class EpisodeWriter:
     def _loop(self) -> None:
         while (ep := self.q.get()) is not None:
             try:
-                data = episodes.to_bytes(ep)
-                name = episodes.episode_name(ep.index)
-                checkpoint.atomic_write_bytes(episodes.episode_dir(self.run_dir) / name, data)
-                self.written.append(name)
-                self.send(name, data)
+                path = episodes.write(self.run_dir, ep)
+                self.written.append(path.name)
+                self.send(path.name, path.read_bytes())
             except BaseException as err:  # reported by close()
                 self.error = err
 
@@ -267,20 +258,35 @@ def newer(have: tuple[str, int] | None, key: tuple[str, int]) -> bool:
     return have is None or key[0] != have[0] or key[1] > have[1]
 
 
-class OnlineRuntime(realtime.Runtime):
-    """The wall-clock runtime as an online actor: syncs pi_rl between decisions, records episodes."""
+class OnlineActor:
+    """What an online actor adds to the wall-clock runtime, as its hooks (`hooks()`): at the start, the
+    learner and pi_rl's program; before each decision, the learner's newest pi_rl; after each
+    episode, its record (module docstring)."""
 
-    def __init__(self, robot, engine, config: realtime.RealtimeConfig, learner, template: sac.SACAgent,
-                 writer: EpisodeWriter, first_index: int, meta: dict, obs_dim: int, verbose: bool = True):
-        super().__init__(robot, engine, config)
-        self.learner, self.template, self.writer = learner, template, writer
+    def __init__(self, learner, writer: EpisodeWriter, first_index: int, meta: dict, obs_dim: int,
+                 start: Callable[[realtime.Runtime], sac.SACAgent], verbose: bool = True):
+        self.learner, self.writer, self._start = learner, writer, start
         self.next_index, self.meta, self.obs_dim, self.verbose = first_index, meta, obs_dim, verbose
+        self.rt: realtime.Runtime | None = None
+        self.template: sac.SACAgent | None = None
         self.syncs = 0
         self.first_digest = self.last_digest = None
         self.learner_status: dict[str, Any] = {}
         self.records: list[dict] = []
         self._have: tuple[str, int] | None = None
         self._misses = 0
+
+    def hooks(self) -> realtime.Hooks:
+        return realtime.Hooks(on_start=self.on_start, before_decision=self.before_decision, on_episode=self.on_episode)
+
+    @property
+    def param_version(self) -> int:
+        return self.rt.param_version if self.rt is not None else 0
+
+    def on_start(self, rt: realtime.Runtime) -> None:
+        """Start the learner (`start(rt)` returns pi_rl's template agent) and act with its first publication."""
+        self.rt = rt
+        self.template = self._start(rt)
 
     def apply(self, msg: dict | None) -> bool:
         """Act with a publication's parameters if they are newer than those in use (True)."""
@@ -293,31 +299,30 @@ class OnlineRuntime(realtime.Runtime):
         key = (msg["session"], msg["version"])
         if not newer(self._have, key):
             return False
-        self.engine.set_policy(L.with_actor_leaves(self.template, msg["params"]), "policy")
-        self._have, self.param_version = key, int(msg["version"])
+        self.rt.engine.set_policy(L.with_actor_leaves(self.template, msg["params"]), "policy")
+        self._have, self.rt.param_version = key, int(msg["version"])
         self.syncs += 1
         self.last_digest = L.params_digest(msg["params"])
         if self.first_digest is None:
             self.first_digest = self.last_digest
         return True
 
-    def between_decisions(self) -> None:
+    def before_decision(self, rt: realtime.Runtime) -> None:
         """Take the learner's newest parameters (chunk boundaries only: the worker calls this
         before each decision)."""
         self.apply(self.learner.poll())
 
-    def _close_episode(self, episode: int, last: Observation, finished: bool = True) -> None:
-        super()._close_episode(episode, last, finished)
-        ep = self.episodes[-1]
-        T, eng = self.T, self.engine
+    def on_episode(self, rt: realtime.Runtime, ep: dict, last: Observation, finished: bool) -> None:
+        """Record an episode the runtime closed (its transitions and decisions) and hand it to the learner."""
+        T, eng = rt.T, rt.engine
         misses = eng.counts["deadline_misses"] - self._misses
         self._misses = eng.counts["deadline_misses"]
         versions = [d["param_version"] for d in ep["decisions"]]
         meta = {**self.meta, "success": bool(last.success and finished), "done": bool(last.done and finished),
                 "truncated": bool(last.truncated and finished), "finished": bool(finished),
-                "label_source": getattr(self.robot, "label_source", "env") if finished else "none",
-                "steps": int(last.step), "duration_s": last.step / self.config.rate_hz, "ended_at": time.time(),
-                "env_reward": float(last.reward), "rate_hz": self.config.rate_hz,
+                "label_source": getattr(rt.robot, "label_source", "env") if finished else "none",
+                "steps": int(last.step), "duration_s": last.step / rt.config.rate_hz, "ended_at": time.time(),
+                "env_reward": float(last.reward), "rate_hz": rt.config.rate_hz,
                 "timing": dataclasses.asdict(T), "deadline_misses": int(misses),
                 "policy_decisions": int(sum(v > 0 for v in versions))}
         record = episodes.from_decisions(self.next_index, ep["decisions"], ep["transitions"], meta, self.obs_dim,
@@ -342,23 +347,9 @@ def _session_seed(seed: int, first_index: int) -> int:
     return int(seed) * 1_000_003 + int(first_index)
 
 
-def make_robot(cfg: OnlineConfig, seed: int):
-    """The robot the actor drives: a LeRobot robot (`--robot`) or the simulated `--env`."""
-    from arli.envs import registry
-    from arli.runtime.robot import SimulatedRobot
-
-    if cfg.robot:
-        from arli.runtime import lerobot
-
-        return lerobot.load(cfg.robot)
-    return SimulatedRobot(registry.make_env(cfg.env, cfg.env_action_noise), seed=seed)
-
-
 def run_online(cfg: OnlineConfig, run_dir: str | Path, resume: bool = False,
                success_fn: Callable[[Observation], bool | None] | None = None) -> dict:
     """One actor session with its learner (module docstring); returns the summary (summary.json)."""
-    from arli.runtime.cli import load_backend
-
     run_dir = Path(run_dir)
     cfg_path, timing_path = run_dir / "config.json", run_dir / "timing.json"
     if cfg_path.exists():
@@ -372,13 +363,10 @@ def run_online(cfg: OnlineConfig, run_dir: str | Path, resume: bool = False,
 
     first_index = episodes.next_index(run_dir)
     seed = _session_seed(cfg.seed, first_index)
-    inner = make_robot(cfg, seed)
-    backend = load_backend(cfg.env, cfg.base_policy, cfg.backbone_latency_ms)
+    inner, backend = session_.open_session(session_.Session(
+        env=cfg.env, env_action_noise=cfg.env_action_noise, robot=cfg.robot, base_policy=cfg.base_policy,
+        backbone_latency_ms=cfg.backbone_latency_ms, seed=seed))
     m = backend.metadata
-    if m.obs_shape != (inner.obs_dim,) or m.action_dim != inner.action_dim:
-        raise ConfigError(f"the policy takes obs {m.obs_shape} and gives {m.action_dim} actions; the robot "
-                          f"({cfg.robot or cfg.env}) has obs ({inner.obs_dim},) and {inner.action_dim}; pass the "
-                          f"matching --base-policy, --env or --robot")
     spec = online_spec(cfg, m.H, rl_features(cfg))
     d, d_rl = cfg.d, cfg.d_rl
     if timing_path.exists():
@@ -407,8 +395,9 @@ def run_online(cfg: OnlineConfig, run_dir: str | Path, resume: bool = False,
             "noise": dataclasses.asdict(cfg.noise),
             "reward": cfg.reward, "gamma": cfg.gamma, "env": cfg.env, "session": first_index}
 
-    def make_runtime(robot_, engine, config):
-        T = engine.timing
+    def start(rt: realtime.Runtime) -> sac.SACAgent:
+        """The learner, started once the delays are known; pi_rl compiled before the first episode."""
+        engine, T = rt.engine, rt.engine.timing
         if not timing_path.exists():
             checkpoint.write_json(timing_path, {"H": T.H, "e": T.e, "d": T.d, "d_rl": T.d_rl, "mode": T.mode,
                                                 "rate_hz": cfg.rate_hz, "measured": cfg.d is None})
@@ -421,16 +410,16 @@ def run_online(cfg: OnlineConfig, run_dir: str | Path, resume: bool = False,
         engine.choose_w(jnp.zeros(obs_dim, jnp.float32), jax.random.PRNGKey(0))
         engine.set_policy(None, "warmup")
         engine.latency_ms.clear()
-        rt = OnlineRuntime(robot_, engine, config, handle, template, writer, first_index, meta, inner.obs_dim, cfg.verbose)
-        rt.apply(hello)
-        session["learner_at_start"] = dict(rt.learner_status)
-        held["rt"] = rt
-        return rt
+        actor.template = template
+        actor.apply(hello)
+        session["learner_at_start"] = dict(actor.learner_status)
+        return template
 
+    actor = OnlineActor(handle, writer, first_index, meta, inner.obs_dim, start, cfg.verbose)
     report: dict = {}
     progress: dict = {}
     try:
-        report, _ = realtime.run(robot, backend, spec, rcfg, act_mode="warmup", make_runtime=make_runtime)
+        report, _ = realtime.run(robot, backend, spec, rcfg, act_mode="warmup", hooks=actor.hooks(), acting=cfg.learner.sac)
     finally:
         try:
             writer.close()
@@ -439,17 +428,16 @@ def run_online(cfg: OnlineConfig, run_dir: str | Path, resume: bool = False,
                 progress = handle.stop()
             if all_cpus:
                 os.sched_setaffinity(0, all_cpus)
-    rt: OnlineRuntime = held["rt"]
-    actor = {"actor/param_syncs": rt.syncs, "actor/param_version": rt.param_version,
-             "actor/first_params_digest": rt.first_digest, "actor/last_params_digest": rt.last_digest,
-             "actor/episodes": len(rt.records), "actor/learner_restarts": handle.restarts,
-             "actor/learner_error": getattr(handle, "error", None)}
-    session.update(actor)
+    counts = {"actor/param_syncs": actor.syncs, "actor/param_version": actor.param_version,
+              "actor/first_params_digest": actor.first_digest, "actor/last_params_digest": actor.last_digest,
+              "actor/episodes": len(actor.records), "actor/learner_restarts": handle.restarts,
+              "actor/learner_error": getattr(handle, "error", None)}
+    session.update(counts)
     session.update(runtime={k: v for k, v in report.items() if k != "calibration"}, calibration=report.get("calibration"),
                    ended_at=time.time(), learner_at_end=progress)
     (run_dir / "actor").mkdir(exist_ok=True)
     checkpoint.append_jsonl(run_dir / "actor" / "sessions.jsonl", json.loads(json.dumps(session, default=float)))
-    summary = summarise(run_dir, cfg, progress, actor, report)
+    summary = summarise(run_dir, cfg, progress, counts, report)
     checkpoint.write_json(run_dir / "summary.json", summary)
     return summary
 
@@ -462,7 +450,8 @@ def summarise(run_dir: Path, cfg: OnlineConfig, progress: dict, actor: dict, rep
     return {
         "run_dir": str(run_dir), "env": cfg.env, "method": cfg.method,
         "timing": json.loads((run_dir / "timing.json").read_text()) if (run_dir / "timing.json").exists() else None,
-        "sessions": len(sessions),
+        # a session that crashed wrote no sessions.jsonl line, but its episodes name it
+        "sessions": len({r["first_index"] for r in sessions} | {r["session"] for r in metas if "session" in r}),
         "episode/count": len(ended), "episode/successes": sum(r["success"] for r in ended),
         "episode/success": [int(r["success"]) for r in ended],
         "episode/duration_s": [r["duration_s"] for r in ended],

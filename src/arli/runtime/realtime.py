@@ -1,4 +1,4 @@
-"""Wall-clock execution: the host engine under a real clock against a robot (DESIGN.md section 8).
+"""Wall-clock execution: the host engine under a real clock against a robot (docs/design.md section 7).
 
 Two threads share one `Engine`:
 
@@ -13,10 +13,16 @@ Two threads share one `Engine`:
   skips to the newest chunk whose backbone should already have started; every chunk not ready at
   its first tick is a deadline miss.
 
+Nothing non-finite reaches the robot: a chunk with NaN or inf is refused (never committed; what is
+committed plays, then the hold) and counted, and any non-finite action at the robot is replaced by
+the hold and counted. A policy server that drops is reported on stderr; the robot holds while the
+worker reconnects with backoff, and the outage is in the report.
+
 `d` and `d_rl` are measured, not assumed (`calibrate`): after a warm-up that compiles every program,
-the worker runs the stages while the control loop ticks, and counts the control ticks each consumes
-(a result that arrives after tick k was played is first used at tick k + 1). `d_rl` is a percentile
-of the ticks pi_rl + denoise consume plus a margin, `d` the same for encode + pi_rl + denoise.
+the worker runs the stages, with the pi_rl network that will act, while the control loop ticks, and
+counts the control ticks each consumes (a result that arrives after tick k was played is first used
+at tick k + 1). `d_rl` is a percentile of the ticks pi_rl + denoise consume plus a margin, `d` the
+same for encode + pi_rl + denoise.
 
 The report (`run(...)`) holds tick jitter, deadline misses, per-stage latency percentiles, the
 delays used, the ticks consumed, and the largest action change between consecutive ticks at chunk
@@ -28,6 +34,7 @@ from __future__ import annotations
 
 import dataclasses
 import gc
+import itertools
 import math
 import sys
 import threading
@@ -37,12 +44,11 @@ from typing import Any, Callable
 import jax
 import numpy as np
 
-from arli import schedule
+from arli import mdp, schedule
 from arli.agents import sac
 from arli.config import ConfigError, Timing
-from arli.rollout import simulate as sim
-from arli.runtime.engine import STAGES, Engine, latent_reward
-from arli.runtime.protocol import BasePolicy
+from arli.drivers.host import STAGES, Engine
+from arli.policies.protocol import BackendError, BasePolicy
 from arli.runtime.robot import Observation, Robot
 
 
@@ -62,8 +68,9 @@ class RealtimeConfig:
     pi_rl expects; a measurement above it is reported as a warning."""
     d_rl: int | None = None
     """Ticks between calling pi_rl and the chunk being played; None measures it."""
-    calibration_calls: int = 20
-    """Inference calls timed (after the warm-up) to derive d and d_rl."""
+    calibration_calls: int = 100
+    """Inference calls timed (after the warm-up) to derive d and d_rl (enough that the 99th
+    percentile is not simply the largest of a few)."""
     warmup_calls: int = 3
     """Calls run at the wall clock before timing starts (first-call effects beyond compilation)."""
     percentile: float = 99.0
@@ -146,12 +153,13 @@ class TickClock:
             self.stop = True
             self._cv.notify_all()
 
-    def wait_for(self, episode: int, t: int) -> bool:
-        """Wait until step t of `episode` was played; False if the episode changed or the run stops."""
+    def wait_for(self, episode: int, t: int) -> int | None:
+        """Wait until step t of `episode` was played; returns the step of that episode played last
+        (read with the episode, at once), or None if the episode changed or the run stops."""
         with self._cv:
             while not self.stop and self.episode == episode and self.t < t:
                 self._cv.wait(0.5)
-            return not self.stop and self.episode == episode
+            return self.t if not self.stop and self.episode == episode else None
 
     def wait_next(self) -> int:
         """Wait for the next tick; returns the run's tick count then."""
@@ -162,31 +170,62 @@ class TickClock:
             return self.g
 
 
-class Runtime:
-    """The control loop and the inference worker of one run (module docstring)."""
+@dataclasses.dataclass(frozen=True)
+class Hooks:
+    """What a session adds to the wall-clock runtime (an online actor: `arli.runtime.online`); each
+    is optional and called with the `Runtime`."""
 
-    def __init__(self, robot: Robot, engine: Engine, config: RealtimeConfig):
+    on_start: Callable[[Runtime], None] | None = None
+    """Once the delays are known and the runtime exists, before the first episode starts (an online
+    actor starts its learner and compiles pi_rl here)."""
+    before_decision: Callable[[Runtime], None] | None = None
+    """On the inference worker before each decision, never during one (an online actor takes the
+    learner's newest pi_rl parameters here, setting `runtime.param_version`)."""
+    on_episode: Callable[[Runtime, dict, Observation, bool], None] | None = None
+    """On the control loop after an episode's transitions are built: `(runtime, episode, last
+    observation, finished)`, `finished` False for the episode cut by the run's end (an online actor
+    records it)."""
+
+
+RECONNECT_BACKOFF_S = (0.25, 0.5, 1.0, 2.0, 4.0)
+"""Waits between tries to reach a policy server that dropped (the last repeats)."""
+
+
+class Runtime:
+    """The control loop and the inference worker of one run (module docstring).
+
+    Episode hand-over is safe by construction: every observation is stored under `(episode, step)`
+    and never replaced, the worker reads the step it waited for together with its episode
+    (`TickClock.wait_for`), and a chunk of an episode that has ended is dropped by the engine. So a
+    worker that stalls across an episode's end finds its own episode's observations, or none, never
+    another's.
+    """
+
+    def __init__(self, robot: Robot, engine: Engine, config: RealtimeConfig, hooks: Hooks = Hooks()):
         self.robot, self.engine, self.config, self.T = robot, engine, config, engine.timing
+        self.hooks = hooks
         self.clock = TickClock()
-        self.history: dict[int, np.ndarray] = {}
-        self.rewards: dict[int, float] = {}  # the episode's summed env reward at each tick
+        self.history: dict[tuple[int, int], np.ndarray] = {}  # (episode, step) -> observation
+        self.rewards: dict[int, float] = {}  # the episode's summed env reward at each tick (control loop only)
         self.played: list[tuple[int, int, Any]] = []  # (episode, tick, Played)
         self.jitter_ms: list[float] = []
+        self.act_ms: list[float] = []  # tick -> robot.act returned
         self.stale_obs = 0
         self.decisions: list[dict] = []
         self.skipped = 0
+        self.blocked_actions = 0  # non-finite actions replaced by the hold at the robot
+        self.outages: list[dict] = []  # the policy server lost and found again
+        self.backend_errors: list[str] = []  # calls the backend answered with an error (their chunks lost)
         self.episodes: list[dict] = []
         self.worker_error: BaseException | None = None
         self._root = jax.random.PRNGKey(config.seed)
         self._n_decisions = 0
         self._lock = threading.Lock()
-        self.param_version = 0  # which pi_rl parameters decide (an online actor's `between_decisions` sets it)
+        self._t0 = time.perf_counter()
+        self.calibration_obs: np.ndarray | None = None
+        self.param_version = 0  # which pi_rl parameters decide (an online actor's `before_decision` hook sets it)
 
     # ---- inference worker ----------------------------------------------------------------------
-    def between_decisions(self) -> None:
-        """Called by the worker before each decision, never during one (an online actor pulls new
-        pi_rl parameters here); nothing by default."""
-
     def _worker(self) -> None:
         try:
             self._work()
@@ -195,52 +234,105 @@ class Runtime:
             self.clock.halt()
 
     def _work(self) -> None:
+        while not self.clock.stop:
+            try:
+                self._decide_until_stop()
+            except ConnectionError as err:  # the policy server is gone: hold, reconnect, go on
+                if not self._reconnect(err):
+                    return
+
+    def _reconnect(self, err: ConnectionError) -> bool:
+        """After a lost connection to the policy server: say so, try again with backoff while the run
+        lasts; True once reconnected (the outage recorded), False if the run ended first."""
+        reconnect = getattr(self.engine.backend, "reconnect", None)
+        if reconnect is None:
+            raise err
+        outage = {"lost_at_s": time.perf_counter() - self._t0, "error": str(err), "restored_at_s": None, "tries": 0}
+        self.outages.append(outage)
+        print(f"[arli runtime] {err}; the robot holds while reconnecting", file=sys.stderr, flush=True)
+        for i in itertools.count():
+            if self.clock.stop:
+                return False
+            time.sleep(RECONNECT_BACKOFF_S[min(i, len(RECONNECT_BACKOFF_S) - 1)])
+            outage["tries"] += 1
+            try:
+                reconnect(timeout_s=1.0)
+            except ConnectionError:
+                continue
+            outage["restored_at_s"] = time.perf_counter() - self._t0
+            print(f"[arli runtime] reconnected after {outage['restored_at_s'] - outage['lost_at_s']:.1f} s",
+                  file=sys.stderr, flush=True)
+            return True
+
+    def _decide_until_stop(self) -> None:
         T, eng, clock = self.T, self.engine, self.clock
         episode, j = -1, 0
         while not clock.stop:
-            self.between_decisions()
+            if self.hooks.before_decision is not None:
+                self.hooks.before_decision(self)
             if clock.episode != episode:
                 episode, j = clock.episode, 0
-            if not clock.wait_for(episode, schedule.backbone_obs_step(T, j)):
+            t_now = clock.wait_for(episode, schedule.backbone_obs_step(T, j))
+            if t_now is None:
                 continue
-            while schedule.backbone_obs_step(T, j + 1) <= clock.t:  # behind: take the newest due chunk
+            while schedule.backbone_obs_step(T, j + 1) <= t_now:  # behind: take the newest due chunk
                 j, self.skipped = j + 1, self.skipped + 1
             s_b = schedule.backbone_obs_step(T, j)
-            obs_b = self.history[s_b]
-            ctx = eng.encode(obs_b)
-            if not clock.wait_for(episode, schedule.rl_obs_step(T, j)):
+            obs_b = self.history.get((episode, s_b))
+            if obs_b is None:  # that episode is over
                 continue
-            t_rl = clock.t  # the freshest observation
-            obs_rl = self.history[t_rl]
-            inter, guidance = eng.prepare(j, self.robot.hold())
-            s_rl = eng.rl_state(obs_b, inter, obs_rl)
-            self._n_decisions += 1
-            w = eng.choose_w(s_rl, jax.random.fold_in(self._root, self._n_decisions))
-            chunk = eng.denoise(ctx, w, guidance)
-            if eng.commit(j, chunk, self.robot.hold(), episode=episode):
-                ready = clock.t + 1
-                with self._lock:
-                    self.decisions.append(dict(episode=episode, j=j, backbone_step=s_b, rl_step=t_rl, ready_step=ready,
-                                               due_step=schedule.chunk_ready_step(T, j), s_rl=np.asarray(s_rl),
-                                               w=np.asarray(w), obs_b=np.asarray(obs_b), intermediate=inter,
-                                               obs_rl=np.asarray(obs_rl), param_version=self.param_version,
-                                               latency_ms={s: eng.latency_ms[s][-1] for s in STAGES},
-                                               wall_time=time.time()))
+            try:
+                ctx = eng.encode(obs_b)
+                t_rl = clock.wait_for(episode, schedule.rl_obs_step(T, j))
+                obs_rl = None if t_rl is None else self.history.get((episode, t_rl))
+                if obs_rl is None:
+                    continue
+                self._decide(episode, j, s_b, obs_b, ctx, t_rl, obs_rl)
+            except BackendError as err:  # this chunk is lost (what is committed plays, then the hold); go on
+                self.backend_errors.append(f"chunk {j} of episode {episode}: {err}")
             j += 1
 
+    def _decide(self, episode: int, j: int, s_b: int, obs_b, ctx, t_rl: int, obs_rl) -> None:
+        """Chunk j's decision: s_rl from what is committed and the two observations, pi_rl's w, the
+        expert's chunk, committed (unless refused) and recorded with everything its transition needs."""
+        eng = self.engine
+        inter, guidance = eng.prepare(j, self.robot.hold())
+        s_rl = eng.rl_state(obs_b, inter, obs_rl)
+        self._n_decisions += 1
+        w = eng.choose_w(s_rl, jax.random.fold_in(self._root, self._n_decisions))
+        chunk = eng.denoise(ctx, w, guidance)
+        if eng.commit(j, chunk, self.robot.hold(), episode=episode):  # refused if non-finite
+            ready = self.clock.t + 1
+            with self._lock:
+                self.decisions.append(dict(episode=episode, j=j, backbone_step=s_b, rl_step=t_rl, ready_step=ready,
+                                           due_step=schedule.chunk_ready_step(self.T, j), s_rl=np.asarray(s_rl),
+                                           w=np.asarray(w), obs_b=np.asarray(obs_b), intermediate=inter,
+                                           obs_rl=np.asarray(obs_rl), param_version=self.param_version,
+                                           latency_ms={s: eng.latency_ms[s][-1] for s in STAGES},
+                                           wall_time=time.time()))
+
     # ---- control loop --------------------------------------------------------------------------
-    def _new_episode(self) -> Observation:
+    def _new_episode(self, episode: int) -> Observation:
         o = self.robot.reset()
         self.engine.start_episode(self.robot.hold())
-        self.history, self.rewards = {}, {}
+        self.rewards = {}
+        for key in [k for k in self.history if k[0] < episode - 1]:  # keep the episode before for late readers
+            del self.history[key]
         return o
+
+    def _act(self, action: np.ndarray, target: float) -> None:
+        """Send an action to the robot, the hold instead of anything non-finite."""
+        if not np.isfinite(action).all():
+            self.blocked_actions += 1
+            action = self.robot.hold()
+        self.robot.act(action)
+        self.act_ms.append((time.perf_counter() - target) * 1000.0)
 
     def _control(self, origin: float, g_start: int, n_ticks: int, play_engine: bool = True) -> int:
         """Ticks `g_start .. g_start + n_ticks - 1` of the robot's clock (tick g at origin + g P);
         returns the next tick. Without `play_engine` the robot holds (calibration)."""
-        P, eng, spin = self.config.period_s, self.engine, self.config.spin_ms / 1000.0
+        P, spin = self.config.period_s, self.config.spin_ms / 1000.0
         t, episode, prev_step = 0, self.clock.episode, 0
-        keep = self.T.H + self.T.d + 2 * self.T.cycle_length  # observations the worker may still ask for
         for g in range(g_start, g_start + n_ticks):
             target = origin + g * P
             delay = target - time.perf_counter() - spin
@@ -251,53 +343,91 @@ class Runtime:
             self.jitter_ms.append((time.perf_counter() - target) * 1000.0)
             o = self.robot.observe()
             if self.worker_error is not None:  # no more chunks will come: hold until the end
-                self.robot.act(self.robot.hold())
+                self._act(self.robot.hold(), target)
                 continue
             if not play_engine:
-                self.robot.act(self.robot.hold())
-                self.history[0] = o.obs
+                self._act(self.robot.hold(), target)
+                self.calibration_obs = o.obs
                 self.clock.advance(episode, 0)
                 continue
-            if o.done:
-                self._close_episode(episode, o)
-                episode += 1
-                o, t = self._new_episode(), 0
-            if t > 0 and o.step != prev_step + 1:  # the robot did not step exactly once since the last tick
-                self.stale_obs += 1
-            prev_step = o.step
-            self.history[t], self.rewards[t] = o.obs, o.reward
-            self.history.pop(t - keep, None)
-            played = eng.action(t, self.robot.hold())
-            self.robot.act(played.action)
-            self.played.append((episode, t, played))
-            self.clock.advance(episode, t)
-            t += 1
+            episode, t, prev_step = self._tick(episode, t, o, prev_step, target)
         if play_engine:
             self._close_episode(episode, self.robot.observe(), finished=False)
         return g_start + n_ticks
 
+    def _tick(self, episode: int, t: int, o: Observation, prev_step: int, target: float) -> tuple[int, int, int]:
+        """One control tick on observation `o`: close an ended episode and start the next, keep the
+        observation, play the engine's action for step t and signal the tick; returns the episode,
+        the next step and the robot's step."""
+        if o.done:
+            self._close_episode(episode, o)
+            episode += 1
+            o, t = self._new_episode(episode), 0
+        if t > 0 and o.step != prev_step + 1:  # the robot did not step exactly once since the last tick
+            self.stale_obs += 1
+        keep = self.T.H + self.T.d + 2 * self.T.cycle_length  # observations the worker may still ask for
+        self.history[(episode, t)], self.rewards[t] = o.obs, o.reward
+        self.history.pop((episode, t - keep), None)
+        played = self.engine.action(t, self.robot.hold())
+        self._act(played.action, target)
+        self.played.append((episode, t, played))
+        self.clock.advance(episode, t)
+        return episode, t + 1, o.step
+
+    def run_lockstep(self, n_ticks: int) -> dict:
+        """The control loop and the worker in this one thread, with no clock: every chunk's backbone
+        runs at its `backbone_obs_step`, its decision right after tick `rl_obs_step` was played, and
+        it is ready for the next tick (inference taking exactly its scheduled ticks). With a
+        `LockstepRobot` the run is deterministic; the ticks, decisions and transitions are built by
+        the same code as a wall-clock run's. Returns the report."""
+        T, eng = self.T, self.engine
+        self.clock.episode = eng.episode
+        episode, t, prev_step, j, ctx = eng.episode, 0, 0, 0, None
+        self._t0 = time.perf_counter()
+        for _ in range(n_ticks):
+            o = self.robot.observe()
+            before = episode
+            episode, t, prev_step = self._tick(episode, t, o, prev_step, time.perf_counter())
+            if episode != before:
+                j = 0
+            played = t - 1
+            if schedule.backbone_obs_step(T, j) == played:
+                ctx = eng.encode(self.history[(episode, played)])
+            if schedule.rl_obs_step(T, j) == played:
+                s_b = schedule.backbone_obs_step(T, j)
+                self._decide(episode, j, s_b, self.history[(episode, s_b)], ctx, played, self.history[(episode, played)])
+                j += 1
+        self._close_episode(episode, self.robot.observe(), finished=False)
+        return self.report()
+
+
+
     def _close_episode(self, episode: int, last: Observation, finished: bool = True) -> None:
-        """Latent transitions of an episode from its decisions (DESIGN.md section 2): each decision to
-        the next, and the chunk in which the episode ended, whose s_rl' holds the final observation
+        """Latent transitions of an episode from its decisions (docs/design.md section 3): each decision to
+        the next, discounted over the steps between them (more than a cycle where chunks were
+        skipped), and the chunk in which the episode ended, whose s_rl' holds the final observation
         (as the simulator's frozen one)."""
         spec, T = self.engine.spec, self.T
         with self._lock:
             ds = [d for d in self.decisions if d["episode"] == episode]
-        disc = np.float32(spec.gamma ** T.cycle_length)
         gained = lambda a, b: np.float32(self.rewards.get(b, last.reward) - self.rewards.get(a, 0.0))
         trans = []
         for a, b in zip(ds, ds[1:]):
-            r, m = latent_reward(spec, disc, False, False, False, gained(a["rl_step"], b["rl_step"]))
-            trans.append(sim.make_transition(a["s_rl"], a["w"], r, m, disc, b["s_rl"]))
+            disc = np.float32(spec.gamma ** (b["rl_step"] - a["rl_step"]))
+            r, m = mdp.latent_reward(spec, disc, False, False, False, gained(a["rl_step"], b["rl_step"]), xp=np)
+            trans.append(mdp.make_transition(a["s_rl"], a["w"], np.float32(r), np.float32(m), disc, b["s_rl"]))
         if ds and finished:
             a = ds[-1]
+            disc = np.float32(spec.gamma ** (schedule.decision_step(T, a["j"] + 1) - a["rl_step"]))
             inter, _ = self.engine.prepare(a["j"] + 1, self.robot.hold())
-            obs_b = self.history.get(schedule.backbone_obs_step(T, a["j"] + 1), last.obs)
+            obs_b = self.history.get((episode, schedule.backbone_obs_step(T, a["j"] + 1)), last.obs)
             s_next = np.asarray(self.engine.rl_state(obs_b, inter, last.obs))
-            r, m = latent_reward(spec, disc, last.success, True, last.truncated, gained(a["rl_step"], None))
-            trans.append(sim.make_transition(a["s_rl"], a["w"], r, m, disc, s_next))
+            r, m = mdp.latent_reward(spec, disc, last.success, True, last.truncated, gained(a["rl_step"], None), xp=np)
+            trans.append(mdp.make_transition(a["s_rl"], a["w"], np.float32(r), np.float32(m), disc, s_next))
         self.episodes.append(dict(episode=episode, steps=last.step, done=last.done, success=last.success, transitions=trans,
                                   num_transitions=len(trans), decisions=ds))
+        if self.hooks.on_episode is not None:
+            self.hooks.on_episode(self, self.episodes[-1], last, finished)
 
     # ---- phases --------------------------------------------------------------------------------
     def calibrate(self, calls: int, origin: float, g_start: int) -> tuple[dict[str, list[int]], int]:
@@ -307,7 +437,7 @@ class Runtime:
         total, rl = [], []
 
         def stages(ctx):
-            obs = self.history[0]
+            obs = self.calibration_obs
             inter, guidance = eng.prepare(0, self.robot.hold())
             return eng.denoise(ctx, eng.choose_w(eng.rl_state(obs, inter, obs), self._root), guidance)
 
@@ -315,20 +445,20 @@ class Runtime:
             try:
                 for _ in range(self.config.warmup_calls):
                     clock.wait_next()
-                    stages(eng.encode(self.history[0]))
+                    stages(eng.encode(self.calibration_obs))
                 eng.latency_ms.clear()
                 for _ in range(calls):
                     k0 = clock.wait_next()
-                    stages(eng.encode(self.history[0]))
+                    stages(eng.encode(self.calibration_obs))
                     total.append(ticks_consumed(k0, clock.g))
-                    ctx = eng.encode(self.history[0])
+                    ctx = eng.encode(self.calibration_obs)
                     k0 = clock.wait_next()
                     stages(ctx)
                     rl.append(ticks_consumed(k0, clock.g))
             finally:
                 clock.halt()
 
-        self.history[0] = self.robot.observe().obs
+        self.calibration_obs = self.robot.observe().obs
         worker = threading.Thread(target=measure, name="arli-calibrate", daemon=True)
         worker.start()
         g = g_start
@@ -338,8 +468,10 @@ class Runtime:
         return {"total": total, "rl": rl}, g
 
     def run(self, origin: float, g_start: int, n_ticks: int) -> dict:
-        """The control loop (this thread) and the worker for `n_ticks` ticks; returns the report."""
+        """The control loop (this thread) and the worker for `n_ticks` ticks; returns the report
+        (a failed worker raises a RuntimeError that carries the report as `.report`)."""
         self.clock.episode = self.engine.episode
+        self._t0 = time.perf_counter()
         worker = threading.Thread(target=self._worker, name="arli-inference", daemon=True)
         worker.start()
         try:
@@ -348,7 +480,9 @@ class Runtime:
             self.clock.halt()
             worker.join(timeout=10.0)
         if self.worker_error is not None:
-            raise RuntimeError(f"the inference worker failed: {self.worker_error!r}") from self.worker_error
+            err = RuntimeError(f"the inference worker failed: {self.worker_error!r}")
+            err.report = self.report()
+            raise err from self.worker_error
         return self.report()
 
     # ---- report --------------------------------------------------------------------------------
@@ -383,14 +517,23 @@ class Runtime:
             "steps": len(self.played),
             "episodes": len(self.episodes),
             "successes": sum(e["success"] for e in self.episodes),
+            # wake-up lateness of each tick, and the tick -> robot.act latency (observe, engine, act)
             "jitter_ms": {"p50": float(np.percentile(jit, 50)), "p99": float(np.percentile(jit, 99)), "max": float(np.max(jit))},
+            "act_latency_ms": percentiles(self.act_ms, (50, 99, 100)),
             "worst_tick": self.worst_tick(),
+            # per chunk start the robot reached: nothing committed at its first tick (late or never decided)
             "deadline_misses": eng.counts["deadline_misses"],
             "fallback_ticks": eng.counts["fallback_ticks"],
             "hold_ticks": eng.counts["hold_ticks"],
             "chunks": len(self.decisions),
-            "late_chunks": len(late),
+            # per decided chunk: ready after its due step (a different population from deadline_misses)
+            "late_decisions": len(late),
             "skipped_chunks": self.skipped,
+            "refused_chunks": eng.counts["refused_chunks"],
+            "blocked_actions": self.blocked_actions,
+            "server_outages": [dict(o) for o in self.outages],
+            "backend_errors": len(self.backend_errors), "backend_error_examples": self.backend_errors[:3],
+            "server_lost_at_end": bool(self.outages and self.outages[-1]["restored_at_s"] is None),
             "stale_observations": self.stale_obs,
             "latency_ms": {s: percentiles(eng.latency_ms.get(s, [])) for s in STAGES},
             "d": self.T.d,
@@ -403,26 +546,42 @@ class Runtime:
 
 
 def _warm(engine: Engine, obs: np.ndarray) -> None:
-    """Compile pi_rl and s_rl for this engine's shapes (the backend warms itself)."""
-    T = engine.timing
-    s_rl = engine.rl_state(obs, np.zeros((T.d, engine.A), np.float32), obs)
-    engine.choose_w(s_rl, jax.random.PRNGKey(0))
+    """Run one whole decision on this engine's shapes (s_rl, pi_rl, the noise expansion, the
+    backend's encode and denoise, guided when RTC is on), so that no first-call cost lands on the
+    first chunk; the latencies are then forgotten."""
+    inter, guidance = engine.prepare(0, np.zeros(engine.A, np.float32))
+    s_rl = engine.rl_state(obs, inter, obs)
+    engine.denoise(engine.encode(obs), engine.choose_w(s_rl, jax.random.PRNGKey(0)), guidance)
+    engine.start_episode(np.zeros(engine.A, np.float32))  # prepare may have committed fallbacks
     engine.latency_ms.clear()
 
 
-def run(robot: Robot, backend: BasePolicy, spec: sim.RolloutSpec, config: RealtimeConfig = RealtimeConfig(),
-        agent: sac.SACAgent | None = None, act_mode: sim.ActMode = "base",
-        make_runtime: Callable[[Robot, Engine, RealtimeConfig], Runtime] = Runtime) -> tuple[dict, Runtime]:
+def run(robot: Robot, backend: BasePolicy, spec: mdp.RolloutSpec, config: RealtimeConfig = RealtimeConfig(),
+        agent: sac.SACAgent | None = None, act_mode: mdp.ActMode = "base", hooks: Hooks = Hooks(),
+        acting: sac.SACConfig | None = None) -> tuple[dict, Runtime]:
     """Warm up, measure d and d_rl (unless given), then run at the wall clock for
     `config.duration_s`; returns the report (the calibration's ticks consumed and latencies under
     "calibration") and the runtime (played ticks, decisions, episodes with their transitions).
-    `make_runtime` builds the runtime once the engine (with the delays used) exists, before the
-    first episode starts (an online actor subclasses `Runtime` and starts its learner there)."""
+    `hooks` are what a session adds (`Hooks`; `on_start` runs once the runtime with the delays used
+    exists, before the first episode starts). `acting` is the SAC config of a pi_rl that acts later
+    (an online actor's, whose learner publishes it): without an `agent`, the calibration then times
+    a network of that architecture sampling its noise, not the `act_mode` it starts with."""
     if spec.residual:
         raise ConfigError("the wall-clock runtime runs noise-space methods (DSRL/ARLI): residual RL edits every "
                           "tick, which its control loop does not call pi_rl for; run residual RL on a step clock")
     backend.warmup(spec.rtc.beta if spec.rtc is not None else None)
     obs0 = robot.observe().obs
+    probe = None
+    if config.d is None:  # built and compiled before the robot's clock starts, so calibration starts on time
+        probe_spec = dataclasses.replace(spec, timing=dataclasses.replace(spec.timing, d=spec.timing.d_rl))
+        probe_agent, probe_mode = agent, act_mode
+        if agent is None and acting is not None:  # time the network that will act
+            A = backend.metadata.action_dim
+            probe_agent = sac.create(jax.random.PRNGKey(0), acting, probe_spec.rl_state_dim(int(np.size(obs0)), A),
+                                     probe_spec.w_dim(A))
+            probe_mode = "policy"
+        probe = Engine(probe_spec, backend, probe_agent, probe_mode)
+        _warm(probe, obs0)
     switch, threshold = sys.getswitchinterval(), gc.get_threshold()
     sys.setswitchinterval(config.switch_interval_ms / 1000.0)
     P = config.period_s
@@ -430,20 +589,20 @@ def run(robot: Robot, backend: BasePolicy, spec: sim.RolloutSpec, config: Realti
     robot.start(origin, P)
     g, calibration = 0, {}
     try:
-        if config.d is None:
-            probe_spec = dataclasses.replace(spec, timing=dataclasses.replace(spec.timing, d=spec.timing.d_rl))
-            probe = Engine(probe_spec, backend, agent, act_mode)
-            _warm(probe, obs0)
+        if probe is not None:
             ticks, g = Runtime(robot, probe, config).calibrate(config.calibration_calls, origin, g)
             d, d_rl = derive_delays(ticks["total"], ticks["rl"], config.percentile, config.margin_ticks)
             calibration = {"ticks_consumed": {k: percentiles(v, (50, 99, 100)) for k, v in ticks.items()},
-                           "latency_ms": {s: percentiles(probe.latency_ms.get(s, [])) for s in STAGES}}
+                           "latency_ms": {s: percentiles(probe.latency_ms.get(s, [])) for s in STAGES},
+                           "calls": len(ticks["total"]), "pi_rl": probe.act_mode}
         else:
             d, d_rl = config.d, config.d_rl
         engine = Engine(dataclasses.replace(spec, timing=realtime_timing(spec.timing, d, d_rl, config.rate_hz)),
                         backend, agent, act_mode)
         _warm(engine, obs0)
-        rt = make_runtime(robot, engine, config)
+        rt = Runtime(robot, engine, config, hooks)
+        if hooks.on_start is not None:
+            hooks.on_start(rt)
         robot.reset()
         engine.start_episode(robot.hold())
         gc.collect()

@@ -1,4 +1,4 @@
-"""Robots for the wall-clock runtime: a small protocol and a simulated robot (DESIGN.md section 8).
+"""Robots for the wall-clock runtime: a small protocol and a simulated robot (docs/design.md section 7).
 
 A robot runs on its own clock. The runtime's control loop reads the latest observation, sends the
 action for the next control step and asks for the hold action when nothing else is committed;
@@ -21,7 +21,7 @@ import jax
 import numpy as np
 
 from arli.envs.base import Env
-from arli.runtime.engine import env_programs
+from arli.envs.base import env_programs
 
 
 @dataclasses.dataclass(frozen=True)
@@ -213,3 +213,21 @@ class SimulatedRobot(ClockedRobot):
             self._hold = np.asarray(self._hold_fn(state), np.float32)
             self._obs = Observation(obs, step + 1, bool(done), bool(info["success"]), bool(info["truncated"]), o.reward + float(r))
             self.steps_total += 1
+
+
+class LockstepRobot(SimulatedRobot):
+    """A simulated robot with no clock of its own: it steps once per command, when it gets it. Under
+    `arli.runtime.realtime.Runtime.run_lockstep` a wall-clock run is then deterministic (inference
+    taking exactly its scheduled ticks), which is how its transitions are compared with the step
+    clock's."""
+
+    def start(self, origin: float, period_s: float) -> None:
+        """Nothing to start: steps happen in `act`."""
+
+    def stop(self) -> None:
+        """Nothing to stop."""
+
+    def act(self, action: np.ndarray) -> None:
+        """Apply the command: one env step now."""
+        super().act(action)
+        self._step_once()

@@ -1,5 +1,5 @@
 """A base policy behind a websocket server, in the protocol the openpi client expects, extended with
-split calls (DESIGN.md section 8).
+split calls (docs/design.md section 8).
 
 Wire protocol (binary msgpack frames, numpy arrays as in `arli.runtime.wire`):
 
@@ -18,6 +18,14 @@ Wire protocol (binary msgpack frames, numpy arrays as in `arli.runtime.wire`):
   "server_timing": ...}`; the openpi client raises on text frames, `arli.runtime.client` raises
   `ServerError`. The connection stays open and the server keeps serving.
 
+Nothing non-finite crosses the server: a request whose observation, noise, RTC target, weights or
+beta holds NaN or inf gets a `bad_request` error reply, and a chunk the policy returns with a
+non-finite value is answered with a `non_finite` error reply instead of actions.
+
+As openpi's server does, a plain HTTP `GET /healthz` answers 200 `OK` (for load balancers and
+health checks, without a websocket), and with `api_key` set every connection must send the header
+`Authorization: Api-Key <key>` (openpi-client's `api_key`); others get 401.
+
 Inference runs on one worker thread, off the event loop, so connections are served while a call
 computes. Each client's contexts are bounded (least recently used dropped first) and freed when
 it disconnects.
@@ -29,9 +37,12 @@ import asyncio
 import collections
 import concurrent.futures
 import dataclasses
+import hmac
+import http
 import itertools
 import json
 import logging
+import socket
 import threading
 import time
 from typing import Any
@@ -41,7 +52,7 @@ import websockets
 import websockets.asyncio.server as ws_server
 
 from arli.runtime import wire
-from arli.runtime.protocol import BasePolicy, check_guidance, check_noise, check_obs
+from arli.policies.protocol import BasePolicy, check_guidance, check_noise, check_obs
 
 log = logging.getLogger(__name__)
 METHODS = ("infer", "encode", "denoise", "free")
@@ -62,6 +73,8 @@ class ServerConfig:
     """Backbone contexts kept per client; the least recently used is dropped beyond it."""
     seed: int = 0
     """Seed of the noise drawn for `infer` calls that bring none."""
+    api_key: str | None = None
+    """If set, connections must send `Authorization: Api-Key <api_key>` (openpi-client's `api_key`)."""
 
     def __post_init__(self):
         if self.max_message_bytes < 1024 or self.max_contexts_per_client < 1:
@@ -74,6 +87,28 @@ class RequestError(Exception):
     def __init__(self, kind: str, message: str):
         super().__init__(message)
         self.kind = kind
+
+
+def finite_chunk(chunk: Any) -> np.ndarray:
+    """The policy's chunk, or a `non_finite` RequestError if it holds NaN or inf (never sent as actions)."""
+    a = np.asarray(chunk)
+    if not np.isfinite(a).all():
+        raise RequestError("non_finite", f"the policy returned {int(a.size - np.isfinite(a).sum())} non-finite action "
+                                         "values for this request; nothing was sent")
+    return a
+
+
+def check_port_free(host: str, port: int) -> None:
+    """A clear OSError before any warm-up when `host:port` cannot be bound (in use, or not an address here)."""
+    if port == 0:
+        return
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            sock.bind((host, port))
+        except OSError as err:
+            raise OSError(f"cannot serve on {host}:{port}: {err.strerror or err}; choose another --port or stop what "
+                          "holds it") from None
 
 
 def _ms(t0: float) -> float:
@@ -134,6 +169,8 @@ class PolicyServer:
 
     def _context(self, contexts: collections.OrderedDict, req: dict):
         h = req.get("context")
+        if isinstance(h, bool) or not isinstance(h, int):
+            raise RequestError("bad_request", f"'context' must be the int handle encode returned, got {type(h).__name__}")
         if h not in contexts:
             raise RequestError(
                 "unknown_context",
@@ -162,7 +199,7 @@ class PolicyServer:
             obs, noise, guidance = self._obs(req), self._noise(req, False), self._guidance(req)
             ctx = await self._timed(timing, "encode", self.policy.encode, obs)
             chunk = await self._timed(timing, "denoise", self.policy.denoise, ctx, noise, guidance)
-            return {"actions": chunk}
+            return {"actions": finite_chunk(chunk)}
         if method == "encode":
             obs = self._obs(req)
             ctx = await self._timed(timing, "encode", self.policy.encode, obs)
@@ -177,9 +214,10 @@ class PolicyServer:
             chunk = await self._timed(timing, "denoise", self.policy.denoise, ctx, noise, guidance)
             if req.get("release", False):
                 contexts.pop(h, None)
-            return {"actions": chunk, "context": h}
+            return {"actions": finite_chunk(chunk), "context": h}
         if method == "free":
-            return {"freed": contexts.pop(req.get("context"), None) is not None}
+            h = req.get("context")
+            return {"freed": isinstance(h, int) and contexts.pop(h, None) is not None}
         raise RequestError("unknown_method", f"method {method!r} is not one of {list(METHODS)}")
 
     async def _reply(self, message: Any, contexts: collections.OrderedDict) -> bytes | str:
@@ -222,12 +260,23 @@ class PolicyServer:
         finally:
             self._clients.pop(cid, None)  # a disconnect frees the client's contexts
 
+    def _process_request(self, connection: ws_server.ServerConnection, request):
+        """HTTP before the websocket: `GET /healthz`, and the API key when one is set."""
+        if request.path.split("?")[0] == "/healthz":
+            return connection.respond(http.HTTPStatus.OK, "OK\n")
+        key = self.config.api_key
+        if key is not None:
+            given = request.headers.get("Authorization", "")
+            if not hmac.compare_digest(given.encode(), f"Api-Key {key}".encode()):
+                return connection.respond(http.HTTPStatus.UNAUTHORIZED, "missing or wrong 'Authorization: Api-Key ...'\n")
+        return None
+
     # ---- running -------------------------------------------------------------------------------
     async def serve(self) -> None:
         """Serve until `stop()`."""
         self._loop, self._stop = asyncio.get_running_loop(), asyncio.Event()
         c = self.config
-        async with ws_server.serve(self._handler, c.host, c.port, compression=None,
+        async with ws_server.serve(self._handler, c.host, c.port, compression=None, process_request=self._process_request,
                                    max_size=4 * c.max_message_bytes) as server:
             self.port = server.sockets[0].getsockname()[1]
             self._ready.set()

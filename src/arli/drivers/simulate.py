@@ -1,4 +1,4 @@
-"""The simulated-delay asynchronous rollout for pure-JAX environments (DESIGN.md section 2).
+"""The jitted simulator: the latent MDP's decision cycles for pure-JAX environments (docs/design.md section 5).
 
 One decision cycle per latent-MDP step, for one environment (callers vmap over environments and
 seeds). A cycle starts at a decision point `S_j + d - d_rl`:
@@ -25,121 +25,15 @@ episode starts on a cycle boundary; the frozen final observation stands in for `
 
 from __future__ import annotations
 
-import dataclasses
-from collections.abc import Callable
-from typing import Literal
-
 import jax
 import jax.numpy as jnp
 from flax import struct
 
-from arli import schedule
-from arli.agents import dsrl, residual, sac
-from arli.config import ConfigError, Timing
+from arli import mdp, schedule
+from arli.agents import dsrl, sac
 from arli.envs.base import Env, EnvState
+from arli.mdp import ActMode, RolloutSpec, Transition
 from arli.policies import flow, rtc
-
-RLState = Literal["naive", "actions", "state", "full"]
-ActMode = Literal["policy", "mean", "warmup", "base"]
-ACT_MODES: tuple[ActMode, ...] = ("policy", "mean", "warmup", "base")
-
-
-def mode_index(act_mode: ActMode) -> jax.Array:
-    """An act mode as the traced index `choose_w` and `residual_edit` also take: one compiled
-    program then serves every mode (evaluation of the base, of pi_rl's mean, of its samples)."""
-    if act_mode not in ACT_MODES:
-        raise ConfigError(f"act_mode must be one of {'|'.join(ACT_MODES)}, got {act_mode!r}")
-    return jnp.int32(ACT_MODES.index(act_mode))
-
-
-def _by_mode(act_mode: ActMode | jax.Array, branches: dict[str, Callable[[], jax.Array]]) -> jax.Array:
-    """The branch of an act mode: chosen at trace time for a name, by `lax.switch` for an index."""
-    if isinstance(act_mode, str):
-        if act_mode not in branches:
-            raise ConfigError(f"act_mode must be one of {'|'.join(ACT_MODES)}, got {act_mode!r}")
-        return branches[act_mode]()
-    return jax.lax.switch(act_mode, [branches[m] for m in ACT_MODES])
-
-
-@dataclasses.dataclass(frozen=True)
-class RTCConfig:
-    """Real-time chunking guidance during denoising (DESIGN.md section 4)."""
-
-    schedule: Literal["exp", "linear", "hard"] = "exp"
-    """Prefix-weight schedule (`exp` is the paper's soft masking)."""
-    beta: float = 5.0
-    """Maximum guidance weight (5 Kinetix, 10 Aloha/real)."""
-    end: int | None = None
-    """Where the prefix weights reach 0 (default H - e)."""
-
-
-@dataclasses.dataclass(frozen=True)
-class RolloutSpec:
-    """Everything static about how a method acts in the environment."""
-
-    timing: Timing = Timing()
-    """Chunking and latency (mode sync/async)."""
-    rl_state: RLState = "full"
-    """What pi_rl and the critic see: naive s_{t-d}; actions (+a_{t-d:t}); state (+s_{t-d_rl}); full."""
-    rtc: RTCConfig | None = None
-    """RTC guidance towards the committed actions, or None for plain denoising."""
-    noise: dsrl.NoiseConfig = dsrl.NoiseConfig()
-    """Noise parametrisation of w (repeated or full) and warm-up noise."""
-    reward: Literal["dsrl", "sum"] = "dsrl"
-    """`dsrl`: -1 per chunk, 0 with mask 0 on success; `sum`: summed env reward."""
-    gamma: float = 0.999
-    """Per-step discount; a chunk transition is discounted by gamma ** cycle_length."""
-    b_w: float = 1.0
-    """Noise magnitude bound of pi_rl (warm-up noise is kept inside it)."""
-    residual: bool = False
-    """Residual RL (DESIGN section 6): the base policy samples N(0, I) noise and pi_rl adds
-    a_res = b_w tanh(.) to every executed action, acting on (s_t, a_t) each step."""
-    rl_features: tuple[int, ...] | None = None
-    """Observation indices pi_rl and the critic see (None: all). The base policy always gets the
-    whole observation; `arli.pretrain.demos.varying_features` finds the non-constant ones."""
-
-    def __post_init__(self):
-        if self.rtc is not None and self.timing.mode != "async":
-            raise ConfigError("RTC guidance needs timing.mode='async' (nothing is committed past a sync hold)")
-        if self.rl_state not in ("naive", "actions", "state", "full"):
-            raise ConfigError(f"rl_state must be naive|actions|state|full, got {self.rl_state!r}")
-
-    def rl_obs(self, obs: jax.Array) -> jax.Array:
-        """The part of an observation pi_rl and the critic see."""
-        return obs if self.rl_features is None else obs[..., jnp.asarray(self.rl_features)]
-
-    def rl_state_dim(self, obs_dim: int, action_dim: int) -> int:
-        """Size of the flat s_rl vector (residual RL: (s_t, a_t))."""
-        if self.rl_features is not None:
-            if not self.rl_features or max(self.rl_features) >= obs_dim or min(self.rl_features) < 0:
-                raise ConfigError(f"rl_features must be non-empty indices into the {obs_dim} observation features")
-            obs_dim = len(self.rl_features)
-        if self.residual:
-            return obs_dim + action_dim
-        n = obs_dim
-        if self.rl_state in ("actions", "full"):
-            n += self.timing.d * action_dim
-        if self.rl_state in ("state", "full"):
-            n += obs_dim
-        return n
-
-    def obs_offsets(self, obs_dim: int, action_dim: int) -> tuple[int, ...]:
-        """Where each observation s_rl holds starts in it: s_{t-d} at 0, and s_{t-d_rl} after the
-        intermediate actions for the `state` and `full` variants (pixel SAC finds its images there)."""
-        if self.rl_features is not None:
-            obs_dim = len(self.rl_features)
-        if self.residual or self.rl_state in ("naive", "actions"):
-            return (0,)
-        return (0, obs_dim + (self.timing.d * action_dim if self.rl_state == "full" else 0))
-
-    def w_dim(self, action_dim: int) -> int:
-        """Size of pi_rl's output (w, or a_res for residual RL)."""
-        return action_dim if self.residual else dsrl.w_dim(self.noise, self.timing.H, action_dim)
-
-    @property
-    def transitions_per_cycle(self) -> int:
-        """Latent transitions a cycle emits: one chunk decision, or one per step for residual RL."""
-        return self.timing.cycle_length if self.residual else 1
 
 
 @struct.dataclass
@@ -155,53 +49,12 @@ class Carry:
     finished: jax.Array  # [] bool: an ended episode that is not reset (evaluation)
 
 
-Transition = dict  # one latent-MDP transition (DESIGN.md section 2), as the replay buffer stores it:
-# obs [R] s_rl, actions [W] w, rewards [], masks [] (0 at a true terminal), discounts [], next_obs [R]
-
-
-def make_transition(obs, actions, rewards, masks, discounts, next_obs) -> Transition:
-    """A transition dict in the layout `arli.agents.sac.update` reads."""
-    return dict(obs=obs, actions=actions, rewards=rewards, masks=masks, discounts=discounts, next_obs=next_obs)
-
-
-def rl_state(spec: RolloutSpec, obs_b: jax.Array, intermediate: jax.Array, obs_rl: jax.Array) -> jax.Array:
-    """s_rl for the chosen variant: concat of s_{t-d}, flattened a_{t-d:t}, s_{t-d_rl}."""
-    parts = [spec.rl_obs(obs_b)]
-    if spec.rl_state in ("actions", "full"):
-        parts.append(intermediate.reshape(-1))
-    if spec.rl_state in ("state", "full"):
-        parts.append(spec.rl_obs(obs_rl))
-    return jnp.concatenate(parts).astype(jnp.float32)
-
-
-def _hold_committed(env: Env, spec: RolloutSpec, env_state: EnvState) -> tuple[jax.Array, jax.Array]:
-    H, d = spec.timing.H, spec.timing.d
-    hold = env.hold_action(env_state)
-    committed = jnp.zeros((H, env.action_dim), jnp.float32).at[:d].set(hold)
-    return committed, jnp.arange(H) < d
-
-
 def init_carry(env: Env, spec: RolloutSpec, key: jax.Array) -> Carry:
     """A fresh episode about to play its prologue."""
     env_state, obs = env.reset(key)
-    committed, valid = _hold_committed(env, spec, env_state)
-    if spec.timing.first_chunk == "zero_latency":  # nothing is committed before the first chunk
-        committed, valid = jnp.zeros_like(committed), jnp.zeros_like(valid)
+    committed, valid = mdp.initial_committed(spec.timing, env.hold_action(env_state), env.action_dim)
     f = jnp.asarray(False)
     return Carry(env_state, obs, jnp.copy(obs), committed, valid, jnp.asarray(True), f)  # no aliased leaves (donation)
-
-
-def choose_w(spec: RolloutSpec, agent, act_mode: ActMode | jax.Array, s_rl, action_dim: int, key) -> jax.Array:
-    """The noise w of one decision: pi_rl sampled (`policy`) or its mean (`mean`), the warm-up
-    distribution (`warmup`) or the base policy's N(0, I) (`base`); `act_mode` a name or its
-    `mode_index`."""
-    H = spec.timing.H
-    return _by_mode(act_mode, {
-        "policy": lambda: sac.sample_actions(agent, s_rl, key),
-        "mean": lambda: sac.sample_actions(agent, s_rl, key, deterministic=True),
-        "warmup": lambda: dsrl.sample_warmup_noise(key, spec.noise, H, action_dim, spec.b_w),
-        "base": lambda: dsrl.sample_base_noise(key, spec.noise, H, action_dim),
-    })
 
 
 def _play(env: Env, env_state, obs, alive, actions, keys, active=None):
@@ -230,29 +83,7 @@ def _play(env: Env, env_state, obs, alive, actions, keys, active=None):
     return env_state, obs, alive, out
 
 
-def residual_state(spec: RolloutSpec, obs: jax.Array, base_action: jax.Array) -> jax.Array:
-    """Residual RL's x = (s_t, a_t): pi_rl's features of the observation and the base action."""
-    return residual.residual_obs(spec.rl_obs(obs), base_action)
-
-
-def residual_edit(agent, act_mode: ActMode | jax.Array, x: jax.Array, key: jax.Array, action_dim: int, b_w: float) -> jax.Array:
-    """Residual RL's a_res `[A]` on x = (s_t, a_t) for an act mode: pi_rl's sample or mean, the
-    warm-up's uniform edit inside [-b_w, b_w], or (the base policy alone) zero; `act_mode` a name or
-    its `mode_index`."""
-    return _by_mode(act_mode, {
-        "policy": lambda: sac.sample_actions(agent, x, key),
-        "mean": lambda: sac.sample_actions(agent, x, key, deterministic=True),
-        "warmup": lambda: jax.random.uniform(key, (action_dim,), minval=-b_w, maxval=b_w) * dsrl.SUPPORT_MARGIN,
-        "base": lambda: jnp.zeros((action_dim,), jnp.float32),
-    })
-
-
-def residual_reward(spec: RolloutSpec, success, terminal):
-    """Residual RL's per-step reward: -1, 0 at success, -1/(1-gamma) at a failure terminal."""
-    return jnp.where(success, 0.0, jnp.where(terminal, -1.0 / (1.0 - spec.gamma), -1.0))
-
-
-def _play_residual(env, spec, agent, act_mode, env_state, obs, alive, base_actions, next_actions, active, key):
+def _play_residual(env, spec, agent, act_mode, env_state, obs, alive, base_actions, next_actions, active, keys):
     """`_play` with residual RL: each step executes a_t + a_res, a_res = pi_rl(s_t, a_t).
 
     Emits one transition per step: ((s_t, a_t), a_res, r, mask, gamma, (s_{t+1}, a_{t+1})), where
@@ -268,23 +99,22 @@ def _play_residual(env, spec, agent, act_mode, env_state, obs, alive, base_actio
         a, a_next, k, act = xs
         alive = alive_in & act
         k_act, k_env = jax.random.split(k)
-        x = residual_state(spec, o, a)
-        a_res = residual_edit(agent, act_mode, x, k_act, A, b_w)
+        x = mdp.residual_state(spec, o, a)
+        a_res = mdp.residual_edit(agent, act_mode, x, k_act, A, b_w)
         s2, o2, r, done, info = env.step(s, a + a_res, k_env)
         s = jax.tree_util.tree_map(lambda new, old: jnp.where(alive, new, old), s2, s)
         o_next = jnp.where(alive, o2, o)
         success, truncated = alive & info["success"], alive & info["truncated"]
         terminal = alive & done & ~truncated
-        reward = residual_reward(spec, success, terminal)
-        trans = make_transition(
+        reward = mdp.residual_reward(spec, success, terminal)
+        trans = mdp.make_transition(
             obs=x, actions=a_res, rewards=jnp.float32(reward), masks=jnp.where(terminal, 0.0, 1.0),
-            discounts=jnp.float32(spec.gamma), next_obs=residual_state(spec, o_next, a_next),
+            discounts=jnp.float32(spec.gamma), next_obs=mdp.residual_state(spec, o_next, a_next),
         )
         out = dict(reward=jnp.where(alive, r, 0.0), success=success, truncated=truncated,
                    done=alive & done, stepped=alive, obs=o_next)
         return (s, o_next, alive_in & ~(alive & done)), (out, trans, alive)
 
-    keys = jax.random.split(key, L)
     (env_state, obs, alive_end), (out, trans, valid) = jax.lax.scan(
         body, (env_state, obs, alive), (base_actions, next_actions, keys, active)
     )
@@ -315,9 +145,10 @@ def run_cycle(
     T = spec.timing
     H, d, L = T.H, T.d, T.cycle_length
     A = env.action_dim
-    k_pro, k_w, k_steps, k_reset = jax.random.split(key, 4)
     # where each action of this cycle comes from: arli.schedule's plans, as constants at trace time
     first, steady = schedule.cycle_plan(T, first=True), schedule.cycle_plan(T, first=False)
+    n_pro = len(first.prologue) if starting is not False else 0
+    pro_keys, k_w, step_keys, k_reset = mdp.cycle_keys(key, n_pro, L)
     if starting is None:
         pick = lambda name: jnp.where(carry.start, jnp.asarray(getattr(first, name)), jnp.asarray(getattr(steady, name)))
     else:
@@ -326,8 +157,8 @@ def run_cycle(
 
     def decide(obs_rl, cur_committed, cur_valid):
         """pi_rl chooses w from s_rl; the base policy denoises encode(s_{S_j}) from it."""
-        s_rl = rl_state(spec, carry.obs_b, cur_committed[:d], obs_rl)  # intermediate actions [d, A]
-        w = choose_w(spec, agent, "base" if spec.residual else act_mode, s_rl, A, k_w)
+        s_rl = mdp.rl_state(spec, carry.obs_b, cur_committed[:d], obs_rl)  # intermediate actions [d, A]
+        w = mdp.choose_w(spec, agent, "base" if spec.residual else act_mode, s_rl, A, k_w)
         guidance = None
         if spec.rtc is not None:
             prefix = rtc.prefix_weights(H, d, T.e, spec.rtc.schedule, spec.rtc.end)
@@ -337,11 +168,10 @@ def run_cycle(
 
     # 1. prologue: a new episode plays what is committed before its first decision (the hold)
     alive0 = ~carry.finished
-    n_pro = len(first.prologue) if starting is not False else 0
     if n_pro:
         env_state, obs, alive, pro = _play(
             env, carry.env_state, carry.obs, alive0 & carry.start,
-            carry.committed[jnp.asarray(first.prologue)], jax.random.split(k_pro, n_pro),
+            carry.committed[jnp.asarray(first.prologue)], pro_keys,
         )
         alive = jnp.where(carry.start, alive, alive0)
     else:
@@ -365,27 +195,21 @@ def run_cycle(
     if spec.residual:
         nxt = jnp.concatenate([actions[1:], committed[steady.index[0]][None]], axis=0)  # the base action one step later
         env_state, obs_end, alive_end, out, res = _play_residual(
-            env, spec, agent, act_mode, env_state, obs, alive, actions, nxt, active, k_steps
+            env, spec, agent, act_mode, env_state, obs, alive, actions, nxt, active, step_keys
         )
     else:
-        env_state, obs_end, alive_end, out = _play(env, env_state, obs, alive, actions, jax.random.split(k_steps, L), active)
+        env_state, obs_end, alive_end, out = _play(env, env_state, obs, alive, actions, step_keys, active)
 
     obs_seq = jnp.concatenate([obs[None], out["obs"]], axis=0)  # [L+1, O]
     obs_b_next = obs_seq[pick("next_backbone")]  # s_{S_{j+1}}
-    s_rl_next = rl_state(spec, obs_b_next, committed[:d], obs_end)
+    s_rl_next = mdp.rl_state(spec, obs_b_next, committed[:d], obs_end)
 
     success = out["success"].any()
     ended = out["done"].any()
     truncated = out["truncated"].any()
-    failed_terminal = ended & ~success & ~truncated
     discount = jnp.asarray(spec.gamma ** pick("steps"), jnp.float32)
-    if spec.reward == "dsrl":
-        # -1 per chunk; success absorbs at 0; a failure terminal absorbs at -1 forever
-        reward = jnp.where(success, 0.0, jnp.where(failed_terminal, -1.0 / (1.0 - discount), -1.0))
-    else:
-        reward = out["reward"].sum()
-    mask = jnp.where(ended & ~truncated, 0.0, 1.0)
-    transition = make_transition(
+    reward, mask = mdp.latent_reward(spec, discount, success, ended, truncated, out["reward"].sum())
+    transition = mdp.make_transition(
         obs=s_rl, actions=w, rewards=jnp.float32(reward), masks=jnp.float32(mask),
         discounts=discount, next_obs=s_rl_next,
     )
@@ -422,7 +246,7 @@ def evaluate(
 
     Cycles run until every episode has ended (at most the cycles `env.max_steps` needs), so an
     evaluation whose episodes all finish early stops early."""
-    n_cycles = -(-env.max_steps // spec.timing.cycle_length) + 2
+    n_cycles = schedule.episode_cycles(spec.timing, env.max_steps)
     k_init, k_run = jax.random.split(key)
     carries = jax.vmap(lambda k: init_carry(env, spec, k))(jax.random.split(k_init, num_episodes))
     keys = jax.random.split(k_run, n_cycles)

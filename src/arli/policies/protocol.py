@@ -1,7 +1,7 @@
 """The base-policy protocol of the runtime: `encode(obs) -> context`, `denoise(context, w, guidance)
--> chunk`, plus metadata (DESIGN.md section 8).
+-> chunk`, plus metadata (docs/design.md section 8).
 
-The split is what ARLI's timing needs (DESIGN.md section 2): the backbone (`encode`, slow) runs on
+The split is what ARLI's timing needs (docs/design.md section 2): the backbone (`encode`, slow) runs on
 `s_{t-d}` as soon as a chunk is due, the action expert (`denoise`, fast) runs once `pi_rl` has chosen
 the noise `w`. Everything crossing the protocol is numpy (or an opaque context), so a backend can be
 arli's flow policy in this process (`FlowBackend`), a VLA in its own process behind the policy server
@@ -18,6 +18,7 @@ Conventions every backend shares (recorded in `PolicyMetadata`):
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from typing import Any, Protocol, runtime_checkable
 
@@ -102,6 +103,18 @@ class BasePolicy(Protocol):
         ...
 
 
+class BackendError(RuntimeError):
+    """A backend could not answer one call (a policy server's error reply): that call is lost, the
+    backend still serves the next."""
+
+
+def check_finite(name: str, a: np.ndarray) -> None:
+    """A ValueError if a float array holds NaN or inf (nothing non-finite reaches a policy or a robot)."""
+    if np.issubdtype(a.dtype, np.floating) and not np.isfinite(a).all():
+        bad = int(a.size - np.isfinite(a).sum())
+        raise ValueError(f"{name} holds {bad} non-finite value{'s' if bad != 1 else ''} (NaN or inf); send finite numbers")
+
+
 def check_obs(meta: PolicyMetadata, obs: Any) -> np.ndarray:
     """`obs` as an array of the metadata's shape and dtype, or a ValueError saying what was expected."""
     a = np.asarray(obs)
@@ -109,6 +122,7 @@ def check_obs(meta: PolicyMetadata, obs: Any) -> np.ndarray:
         raise ValueError(f"obs has shape {a.shape}, the policy takes {meta.obs_shape}")
     if not np.issubdtype(a.dtype, np.number) or np.issubdtype(a.dtype, np.complexfloating):
         raise ValueError(f"obs has dtype {a.dtype}, the policy takes real numbers ({meta.obs_dtype})")
+    check_finite("obs", a)
     return a.astype(meta.obs_dtype, copy=False)
 
 
@@ -117,6 +131,7 @@ def check_noise(meta: PolicyMetadata, w: Any) -> np.ndarray:
     a = np.asarray(w)
     if a.shape != meta.noise_shape or not np.issubdtype(a.dtype, np.floating):
         raise ValueError(f"noise w has shape {a.shape} and dtype {a.dtype}, the policy takes float {meta.noise_shape}")
+    check_finite("noise w", a)
     return a.astype(np.float32, copy=False)
 
 
@@ -127,8 +142,10 @@ def check_guidance(meta: PolicyMetadata, target: Any, weights: Any, beta: Any) -
         raise ValueError(f"rtc_target has shape {y.shape} and dtype {y.dtype}, expected float {meta.chunk_shape}")
     if wt.shape != (meta.H,) or not np.issubdtype(wt.dtype, np.floating):
         raise ValueError(f"rtc_weights has shape {wt.shape} and dtype {wt.dtype}, expected float ({meta.H},)")
-    if isinstance(beta, bool) or not isinstance(beta, (int, float)) or not beta > 0:
-        raise ValueError(f"rtc_beta must be a positive number, got {beta!r}")
+    if isinstance(beta, bool) or not isinstance(beta, (int, float, np.floating, np.integer)) or not 0 < beta < math.inf:
+        raise ValueError(f"rtc_beta must be a positive finite number, got {beta!r}")
+    check_finite("rtc_target", y)
+    check_finite("rtc_weights", wt)
     return rtc.Guidance(target=y.astype(np.float32), weights=wt.astype(np.float32), beta=float(beta))
 
 
@@ -149,7 +166,8 @@ class FlowBackend:
         g = self._graphdef
         self._encode = jax.jit(lambda p, obs: nnx.merge(g, p).encode(obs))
         self._denoise = jax.jit(lambda p, ctx, w: flow.denoise(nnx.merge(g, p), ctx, w))
-        self._denoise_rtc = jax.jit(lambda p, ctx, w, gd: flow.denoise(nnx.merge(g, p), ctx, w, gd))
+        # beta is an argument of the program, not a constant of it: any beta runs the one compiled program
+        self._denoise_rtc = jax.jit(lambda p, ctx, w, y, wt, beta: flow.denoise(nnx.merge(g, p), ctx, w, rtc.Guidance(y, wt, beta)))
 
     def encode(self, obs: np.ndarray) -> jax.Array:
         """Backbone context `[context_dim]` of one observation (blocks until computed)."""
@@ -157,14 +175,13 @@ class FlowBackend:
         return jax.block_until_ready(self._encode(self._params, jnp.asarray(obs)))
 
     def denoise(self, context: jax.Array, w: np.ndarray, guidance: rtc.Guidance | None = None) -> np.ndarray:
-        """Chunk `[H, A]` from noise `w [H, A]`, RTC-guided if `guidance` (DESIGN.md sections 3, 4)."""
+        """Chunk `[H, A]` from noise `w [H, A]`, RTC-guided if `guidance` (docs/design.md section 4)."""
         w = jnp.asarray(check_noise(self.metadata, w))
         if guidance is None:
             out = self._denoise(self._params, context, w)
         else:
-            gd = rtc.Guidance(jnp.asarray(guidance.target, jnp.float32), jnp.asarray(guidance.weights, jnp.float32),
-                              guidance.beta)
-            out = self._denoise_rtc(self._params, context, w, gd)
+            out = self._denoise_rtc(self._params, context, w, jnp.asarray(guidance.target, jnp.float32),
+                                    jnp.asarray(guidance.weights, jnp.float32), jnp.float32(guidance.beta))
         return np.asarray(out, np.float32)
 
     def warmup(self, beta: float | None = None) -> None:
@@ -202,4 +219,10 @@ class SlowBackend:
     def warmup(self, beta: float | None = None) -> None:
         """Warm up the inner backend (without the added latency)."""
         self.inner.warmup(beta)
+
+    def __getattr__(self, name: str):
+        """Anything else (a remote backend's `reconnect`) is the inner backend's."""
+        if name == "inner":
+            raise AttributeError(name)
+        return getattr(self.inner, name)
 

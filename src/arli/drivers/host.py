@@ -1,4 +1,4 @@
-"""The host engine: asynchronous chunked execution driven tick by tick (DESIGN.md sections 2 and 8).
+"""The host engine: the latent MDP's decision cycles driven tick by tick (docs/design.md section 5).
 
 `Engine` keeps one episode's chunks and what is committed for each absolute step, and asks
 `arli.schedule` every timing question: what plays at tick t (`source_at`), when the backbone
@@ -8,17 +8,14 @@ intermediate actions are and what RTC inpaints (`rtc_target`). It has no timing 
 so the same code runs under two clocks:
 
 - `StepClock` (here): each tick is one step of an arli `Env` (JAX or not), inference is instantaneous
-  in steps, and with the simulator's keys it reproduces `arli.rollout.simulate.run_cycle`'s latent
+  in steps, and with the simulator's keys it reproduces `arli.drivers.simulate.run_cycle`'s latent
   transitions (tests/test_runtime_engine.py);
 - the wall clock (`arli.runtime.realtime`): a control loop plays what is committed while a worker
   thread runs encode / pi_rl / denoise; a late chunk leaves steps uncommitted, which `action` fills
   with the newest chunk's remainder by absolute time and then the hold action, counting the miss.
 
-Key protocol (the simulator's, so a step-clock run can be driven with identical keys): one key per
-decision cycle, split as `k_pro, k_w, k_steps, k_reset = split(key, 4)`; the prologue's steps (before
-an episode's first decision) use `split(k_pro, n_pro)`, the k-th step after decision j uses
-`split(k_steps, cycle_length)[k]`, pi_rl samples with `k_w`, and an episode that ends in the cycle is
-reset with `k_reset`.
+Keys follow the latent MDP's protocol (`arli.mdp.cycle_keys`), so a step-clock run driven with
+the simulator's cycle keys plays what the simulator plays.
 """
 
 from __future__ import annotations
@@ -34,13 +31,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from arli import schedule
+from arli import mdp, schedule
 from arli.agents import dsrl, sac
 from arli.config import ConfigError
-from arli.envs.base import Env, is_host
+from arli.envs.base import Env, env_programs
+from arli.mdp import ActMode, RolloutSpec
 from arli.policies import rtc
-from arli.rollout import simulate as sim
-from arli.runtime.protocol import BasePolicy
+from arli.policies.protocol import BasePolicy
 
 STAGES = ("encode", "pi_rl", "denoise")
 
@@ -60,38 +57,19 @@ class Played:
     late) or `hold` (late and nothing left to play)."""
 
 
-def make_pi_rl(spec: sim.RolloutSpec, act_mode: sim.ActMode, action_dim: int) -> tuple[Callable, Callable | None]:
+def make_pi_rl(spec: RolloutSpec, act_mode: ActMode, action_dim: int) -> tuple[Callable, Callable | None]:
     """Jitted `pi(agent, s_rl, key) -> w` for an act mode (the simulator's `choose_w`), and for
     residual RL (whose chunks come from the base policy's own noise) the per-step
     `edit(agent, x, key) -> a_res` on x = (s_t, a_t) (the simulator's `residual_edit`)."""
-    if act_mode not in ("policy", "mean", "warmup", "base"):
-        raise ConfigError(f"act_mode must be policy|mean|warmup|base, got {act_mode!r}")
+    if act_mode not in mdp.ACT_MODES:
+        raise ConfigError(f"act_mode must be one of {'|'.join(mdp.ACT_MODES)}, got {act_mode!r}")
     if not spec.residual:
-        return jax.jit(lambda agent, s_rl, key: sim.choose_w(spec, agent, act_mode, s_rl, action_dim, key)), None
+        return jax.jit(lambda agent, s_rl, key: mdp.choose_w(spec, agent, act_mode, s_rl, action_dim, key)), None
     b_w = spec.b_w
-    decide = jax.jit(lambda agent, s_rl, key: sim.choose_w(spec, agent, "base", s_rl, action_dim, key))
-    edit = jax.jit(lambda agent, x, key: sim.residual_edit(agent, act_mode, x, key, action_dim,
+    decide = jax.jit(lambda agent, s_rl, key: mdp.choose_w(spec, agent, "base", s_rl, action_dim, key))
+    edit = jax.jit(lambda agent, x, key: mdp.residual_edit(agent, act_mode, x, key, action_dim,
                                                            agent.config.b_w if agent is not None else b_w))
     return decide, edit
-
-
-def cycle_keys(key: jax.Array, n_prologue: int, L: int) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
-    """(prologue step keys [n], k_w, step keys [L], k_reset) of one cycle key (module docstring)."""
-    k_pro, k_w, k_steps, k_reset = jax.random.split(key, 4)
-    pro = jax.random.split(k_pro, n_prologue) if n_prologue else None
-    return pro, k_w, jax.random.split(k_steps, L), k_reset
-
-
-def latent_reward(spec: sim.RolloutSpec, discount: np.float32, success: bool, ended: bool, truncated: bool,
-                  reward_sum: np.float32) -> tuple[np.float32, np.float32]:
-    """(reward, mask) of one chunk transition (DESIGN.md section 2): dsrl -1 per chunk, 0 on success,
-    -1/(1-gamma^L) at a failure terminal; or the summed env reward. Mask 0 at a true terminal."""
-    failed = ended and not success and not truncated
-    if spec.reward == "dsrl":
-        r = np.float32(0.0) if success else (np.float32(-1.0) / (np.float32(1.0) - discount) if failed else np.float32(-1.0))
-    else:
-        r = np.float32(reward_sum)
-    return np.float32(r), np.float32(0.0 if ended and not truncated else 1.0)
 
 
 class Engine:
@@ -101,8 +79,8 @@ class Engine:
     `commit`) share it; the numerics (`encode`, `choose_w`, `denoise`) run outside the lock.
     """
 
-    def __init__(self, spec: sim.RolloutSpec, backend: BasePolicy, agent: sac.SACAgent | None = None,
-                 act_mode: sim.ActMode = "base", rtc_scale: float = 1.0):
+    def __init__(self, spec: RolloutSpec, backend: BasePolicy, agent: sac.SACAgent | None = None,
+                 act_mode: ActMode = "base", rtc_scale: float = 1.0):
         m = backend.metadata
         if m.H != spec.timing.H or m.noise_shape != (m.H, m.action_dim):
             raise ConfigError(
@@ -116,20 +94,21 @@ class Engine:
         self.act_mode = act_mode
         self._pis = {act_mode: make_pi_rl(spec, act_mode, self.A)}
         self._pi, self._edit = self._pis[act_mode]
-        self._rl_state = jax.jit(functools.partial(sim.rl_state, spec))
-        self._residual_state = jax.jit(functools.partial(sim.residual_state, spec))
+        self._rl_state = jax.jit(functools.partial(mdp.rl_state, spec))
+        self._residual_state = jax.jit(functools.partial(mdp.residual_state, spec))
+        self._chunk_noise = jax.jit(lambda w: dsrl.to_chunk_noise(w, spec.noise, spec.timing.H, self.A))
         T = self.timing
         self._prefix = None
         if spec.rtc is not None:
             self._prefix = np.asarray(rtc.prefix_weights(T.H, T.d, T.e, spec.rtc.schedule, spec.rtc.end), np.float32)
             self._prefix = self._prefix * np.float32(rtc_scale)
         self.latency_ms: dict[str, list[float]] = defaultdict(list)
-        self.counts = {"deadline_misses": 0, "fallback_ticks": 0, "hold_ticks": 0}  # over all episodes
+        self.counts = {"deadline_misses": 0, "fallback_ticks": 0, "hold_ticks": 0, "refused_chunks": 0}  # all episodes
         self.episode = -1
         self._lock = threading.RLock()
         self.start_episode(np.zeros(self.A, np.float32))
 
-    def set_policy(self, agent: sac.SACAgent | None, act_mode: sim.ActMode) -> None:
+    def set_policy(self, agent: sac.SACAgent | None, act_mode: ActMode) -> None:
         """Swap pi_rl's parameters and act mode between decisions (an online actor after a sync);
         each act mode's program is built once."""
         if act_mode in ("policy", "mean") and agent is None:
@@ -164,9 +143,15 @@ class Engine:
     def commit(self, j: int, chunk: np.ndarray, hold: np.ndarray, episode: int | None = None) -> bool:
         """Chunk j is decided: commit the steps from its first executed one through the next chunk's
         intermediate steps (holds are taken at this moment). Steps already played are left alone; a
-        chunk of another `episode` than the current one is dropped (returns False)."""
+        chunk of another `episode` than the current one is dropped (returns False), and so is a chunk
+        holding NaN or inf, whatever the backend (counted as `refused_chunks`: what is committed
+        plays, then the hold)."""
         chunk = np.asarray(chunk, np.float32)
         assert chunk.shape == (self.timing.H, self.A), chunk.shape
+        if not np.isfinite(chunk).all():
+            with self._lock:
+                self.counts["refused_chunks"] += 1
+            return False
         with self._lock:
             if episode is not None and episode != self.episode:
                 return False
@@ -257,7 +242,7 @@ class Engine:
 
     def denoise(self, context: Any, w: jax.Array, guidance: rtc.Guidance | None) -> np.ndarray:
         """The chunk `[H, A]` from w (expanded to `[H, A]` noise), RTC-guided if given (timed as `denoise`)."""
-        noise = np.asarray(dsrl.to_chunk_noise(jnp.asarray(w), self.spec.noise, self.timing.H, self.A), np.float32)
+        noise = np.asarray(self._chunk_noise(jnp.asarray(w)), np.float32)
         return self._timed("denoise", self.backend.denoise, context, noise, guidance)
 
 
@@ -274,15 +259,6 @@ class CycleOut:
     """The episode ended in this cycle (the env was reset)."""
     success: bool
     """The task was solved in this cycle."""
-
-
-@functools.lru_cache(maxsize=16)
-def env_programs(env: Env) -> tuple[Callable, Callable, Callable]:
-    """Jitted (step, reset, hold_action) of an env, compiled once per env (envs are hashable); a
-    host env (`env.host`, e.g. MuJoCo) keeps its own methods."""
-    if is_host(env):
-        return env.step, env.reset, env.hold_action
-    return jax.jit(env.step), jax.jit(env.reset), jax.jit(env.hold_action)
 
 
 class StepClock:
@@ -346,8 +322,8 @@ class StepClock:
         eng = self.engine
         terminal = out["done"] and not out["truncated"]
         a_next = eng.committed.get(self.t, np.zeros(eng.A, np.float32))
-        reward = sim.residual_reward(eng.spec, out["success"], terminal)
-        return sim.make_transition(obs=np.asarray(out["x"]), actions=out["a_res"], rewards=np.float32(reward),
+        reward = mdp.residual_reward(eng.spec, out["success"], terminal)
+        return mdp.make_transition(obs=np.asarray(out["x"]), actions=out["a_res"], rewards=np.float32(reward),
                                    masks=np.float32(0.0 if terminal else 1.0), discounts=np.float32(self.spec_gamma),
                                    next_obs=np.asarray(eng.residual_input(self.seen(self.t), a_next)))
 
@@ -362,7 +338,7 @@ class StepClock:
         """One decision cycle (with the prologue first at an episode start)."""
         T, eng = self.T, self.engine
         d0 = schedule.decision_step(T, self.j)
-        pro_keys, k_w, step_keys, k_reset = cycle_keys(key, d0 - self.t if self.j == 0 else 0, T.cycle_length)
+        pro_keys, k_w, step_keys, k_reset = mdp.cycle_keys(key, d0 - self.t if self.j == 0 else 0, T.cycle_length)
         executed, ended = [], False
         k = 0
         while self.j == 0 and self.t < d0:  # the prologue: committed holds before the first decision
@@ -401,10 +377,10 @@ class StepClock:
         else:
             s_rl_next = self._s_rl(j + 1, hold)  # frozen final observation where the episode ended
             discount = np.float32(self.spec_gamma ** steps)
-            reward, mask = latent_reward(eng.spec, discount, success, ended, truncated,
-                                         np.sum(np.asarray(rewards, np.float32), dtype=np.float32))
-            trans = sim.make_transition(obs=np.asarray(s_rl), actions=np.asarray(w), rewards=reward, masks=mask,
-                                        discounts=discount, next_obs=np.asarray(s_rl_next))
+            reward, mask = mdp.latent_reward(eng.spec, discount, success, ended, truncated,
+                                             np.sum(np.asarray(rewards, np.float32), dtype=np.float32), xp=np)
+            trans = mdp.make_transition(obs=np.asarray(s_rl), actions=np.asarray(w), rewards=np.float32(reward),
+                                        masks=np.float32(mask), discounts=discount, next_obs=np.asarray(s_rl_next))
         if ended:
             self._new_episode(k_reset)
         return CycleOut(trans, executed, ended, success)
