@@ -130,6 +130,16 @@ class TraceEnv:
         return jnp.full((self.action_dim,), -5.0)  # distinguishable from any noise value
 
 
+def tiny_backend(obs_dim: int, action_dim: int, H: int, beta: float | None = 5.0):
+    """A small random flow policy in process (`FlowBackend`), warmed up (guided too with `beta`)."""
+    from arli.policies.protocol import FlowBackend
+
+    cfg = flow.FlowPolicyConfig(obs_dim=obs_dim, action_dim=action_dim, H=H, hidden=16, depth=1, context_dim=4)
+    b = FlowBackend(flow.FlowPolicy(cfg, rngs=nnx.Rngs(0)), name="tiny")
+    b.warmup(beta=beta)
+    return b
+
+
 def identity_policy(obs_dim: int, action_dim: int, H: int) -> flow.FlowPolicy:
     """A flow policy whose velocity is zero, so that denoise(w) == w exactly."""
     cfg = flow.FlowPolicyConfig(obs_dim=obs_dim, action_dim=action_dim, H=H, hidden=8, depth=1, context_dim=4)

@@ -347,7 +347,6 @@ def test_pixel_finetune_smoke_on_aloha(env, plan, tmp_path, monkeypatch):
     stacked along channels) from an image base policy, warm-up, updates, an evaluation, a checkpoint.
     The buffer's s_rl hold the env's view (image, then joint state) of the steps each decision saw,
     at the offsets the CNN reads them from, and training moves both CNNs (actor's and critic's)."""
-    pytest.importorskip("pyarrow")
     import jax
     from flax import nnx
     from test_host import record_training_cycles

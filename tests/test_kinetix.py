@@ -292,8 +292,52 @@ def test_ppo_kinetix_tiny_run():
     assert hist["train/approx_kl"] == [0.0] or abs(hist["train/approx_kl"][0]) < 1e-6
     assert hist["train/clip_frac"] == [0.0]
     np.testing.assert_allclose(hist["train/std"], [np.exp(np.asarray(got["log_std"])).mean()], rtol=1e-6)
-    res = ppo.evaluate(make_kinetix(KinetixConfig(max_steps=8)), model, num_envs=4)
-    assert res["eval/episodes"] == 4 and res["eval/solve_rate"] == 0.0  # no swimmer reaches its goal in 8 steps
+
+
+def test_ppo_evaluate_matches_a_hand_rollout():
+    """`ppo.evaluate`: one episode per env with the mean and with the sampled action, against the same
+    episodes stepped by hand (toy: reward 1 on a catch, so the return is the solve rate). The toy
+    episodes (8 steps) run inside a 12-step evaluation, whose steps after an episode's end must not
+    count. Kept off Kinetix, where compiling its episode scan alone takes a minute."""
+
+    @dataclasses.dataclass(frozen=True)
+    class Longer:
+        inner: ToyEnv = ToyEnv(fall_steps=8)
+        max_steps: int = 12
+        obs_dim: int = 4
+        action_dim: int = 1
+
+        def reset(self, key):
+            return self.inner.reset(key)
+
+        def step(self, state, action, key):  # past its landing the toy keeps stepping, and may "catch" again
+            return self.inner.step(state, action, key)
+
+    env, N = Longer(), 64
+    expert = ppo.ActorCritic(env.obs_dim, env.action_dim, ppo.PPOConfig(hidden=8, init_log_std=-1.0), rngs=nnx.Rngs(2))
+    expert.actor.out.kernel[...] = jax.random.normal(jax.random.key(3), expert.actor.out.kernel[...].shape)
+    res = ppo.evaluate(env, expert, num_envs=N, seed=4)
+    step, reset = jax.jit(jax.vmap(env.step)), jax.jit(jax.vmap(env.reset))
+    want = {}
+    for mode, key in zip(("", "_stochastic"), jax.random.split(jax.random.PRNGKey(4), 2)):  # evaluate's keys
+        k0, key = jax.random.split(key)
+        state, obs = reset(jax.random.split(k0, N))
+        ret, solved, alive = np.zeros(N), np.zeros(N, bool), np.ones(N, bool)
+        for k in jax.random.split(key, env.max_steps):
+            ka, ks = jax.random.split(k)
+            a = np.asarray(expert.actor(obs))
+            if mode:
+                a = a + np.exp(-1.0) * np.asarray(jax.random.normal(ka, a.shape))
+            state, obs, r, done, info = step(state, jnp.asarray(np.clip(a, -1, 1), jnp.float32), jax.random.split(ks, N))
+            ret += alive * np.asarray(r)
+            solved |= alive & np.asarray(info["success"])
+            alive &= ~np.asarray(done)
+        assert not alive.any() and ret.max() <= 1.0  # every episode ended within the evaluation, once
+        want |= {f"eval/return{mode}": ret.mean(), f"eval/solve_rate{mode}": solved.mean()}
+    assert res["eval/episodes"] == N and set(res) == set(want) | {"eval/episodes"}
+    for k, v in want.items():
+        assert res[k] == pytest.approx(v, abs=1e-6), (k, res[k], v)
+    assert 0 < want["eval/solve_rate"] < 1 and want["eval/solve_rate"] != want["eval/solve_rate_stochastic"], want
 
 
 # ---------------------------------------------------------------- demonstrations

@@ -20,31 +20,29 @@ from arli.agents.dsrl import NoiseConfig
 from arli.config import ConfigError, Timing
 from arli.drivers.host import Engine
 from arli.policies import flow, rtc
-from arli.policies.protocol import FlowBackend, check_guidance, check_noise, check_obs
+from arli.policies.protocol import check_guidance, check_noise, check_obs
 from arli.policies.rtc import RTCConfig
 from arli.runtime import realtime as R
 from arli.runtime import wire
 from arli.runtime.client import ConnectionLost, PolicyClient, RemoteBackend, ServerError
 from arli.runtime.robot import Observation, Robot, SimulatedRobot
 from arli.runtime.server import PolicyServer, ServerConfig, check_port_free
-from conftest import TraceEnv
+from conftest import TraceEnv, tiny_backend
 
 OBS, A, H = 1, 2, 8
 
 
 @pytest.fixture(scope="module")
 def backend():
-    cfg = flow.FlowPolicyConfig(obs_dim=OBS, action_dim=A, H=H, hidden=16, depth=1, context_dim=4)
-    b = FlowBackend(flow.FlowPolicy(cfg, rngs=nnx.Rngs(0)), name="tiny")
-    b.warmup(beta=5.0)
-    return b
+    return tiny_backend(OBS, A, H)
 
 
 class NaNBackend:
-    """A backend that returns an all-NaN chunk on every `every`-th denoise (a broken VLA)."""
+    """A backend that returns an all-NaN chunk on every `every`-th denoise after the first `after`
+    (a broken VLA; the warm-up calls come first)."""
 
-    def __init__(self, inner, every: int = 2):
-        self.inner, self.metadata, self.every, self.calls = inner, inner.metadata, every, 0
+    def __init__(self, inner, every: int = 2, after: int = 0):
+        self.inner, self.metadata, self.every, self.after, self.calls = inner, inner.metadata, every, after, 0
 
     def encode(self, obs):
         return self.inner.encode(obs)
@@ -52,7 +50,7 @@ class NaNBackend:
     def denoise(self, context, w, guidance=None):
         self.calls += 1
         out = self.inner.denoise(context, w, guidance)
-        return np.full_like(out, np.nan) if self.calls % self.every == 0 else out
+        return np.full_like(out, np.nan) if self.calls > self.after and self.calls % self.every == 0 else out
 
     def warmup(self, beta=None):
         self.inner.warmup(beta)
@@ -367,10 +365,10 @@ def jax_key(i):
 
 
 def test_error_replies_of_a_server_lose_their_chunk_not_the_run(backend):
-    """A served policy that returns NaN every third call (after the client's two warm-up calls): the
-    server answers those with error replies, the runtime counts them, keeps playing what is
-    committed and goes on deciding."""
-    server = PolicyServer(NaNBackend(backend, every=3), ServerConfig(port=0))
+    """A served policy that returns NaN every third call after the warm-up (the client's two calls
+    and the runtime's one decision): the server answers those with error replies, the runtime
+    counts them, keeps playing what is committed and goes on deciding."""
+    server = PolicyServer(NaNBackend(backend, every=3, after=3), ServerConfig(port=0))
     port = server.start()
     remote = RemoteBackend(PolicyClient("127.0.0.1", port, timeout_s=5.0))
     robot = RecordingRobot(TraceEnv(max_steps=100_000, action_dim=A))

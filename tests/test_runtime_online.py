@@ -289,10 +289,11 @@ def test_arli_online_end_to_end_records_episodes_trains_syncs_and_resumes(tmp_pa
     past its warm-up (16 transitions) and 20 offline steps into the online phase within the first
     session, which on an unloaded machine takes a few seconds of the 12 s; on a loaded one the
     learner runs slower by about as much as its start-up did (measured beside busy processes on both
-    cores: the online phase began 24 s into a learner whose start-up took over 60 s), so the session
-    lasts 1.5 start-ups when that is longer (timings printed on failure)."""
+    cores: the online phase began 24 s into a learner whose start-up took over 60 s, and 3.4 s into
+    one whose start-up took 14 s), so the session lasts one start-up when that is longer than 12 s
+    (timings printed on failure)."""
     start_s = _learner_start_s(tmp_path / "probe")
-    duration = min(120.0, max(12.0, 1.5 * start_s))
+    duration = min(120.0, max(12.0, start_s))
     run = tmp_path / "run"
     args = ["online", "--run-dir", str(run), "debug-toy", "--duration-s", f"{duration:.1f}"]
     cli.main(args)

@@ -11,23 +11,20 @@ import msgpack
 import numpy as np
 import pytest
 import websockets.sync.client as ws_client
-from flax import nnx
 
-from arli.policies import flow, rtc
+from arli.policies import rtc
 from arli.runtime import wire
 from arli.runtime.client import PolicyClient, RemoteBackend, ServerError
-from arli.policies.protocol import FlowBackend, PolicyMetadata, SlowBackend
+from arli.policies.protocol import PolicyMetadata, SlowBackend
 from arli.runtime.server import PolicyServer, ServerConfig
+from conftest import tiny_backend
 
 OBS, A, H = 5, 2, 8
 
 
 @pytest.fixture(scope="module")
 def backend():
-    cfg = flow.FlowPolicyConfig(obs_dim=OBS, action_dim=A, H=H, hidden=16, depth=1, context_dim=4)
-    b = FlowBackend(flow.FlowPolicy(cfg, rngs=nnx.Rngs(0)), name="tiny")
-    b.warmup(beta=5.0)
-    return b
+    return tiny_backend(OBS, A, H)
 
 
 @pytest.fixture

@@ -256,9 +256,6 @@ def test_a_torn_last_metrics_line_is_dropped_on_resume(tmp_path, monkeypatch, un
     _assert_resumed_exactly(run, resumed, uninterrupted)
 
 
-@pytest.mark.xfail(strict=True, reason="arli.checkpoint.append_jsonl appends after a torn last line without "
-                   "ending it, so the new row joins the fragment and read_jsonl drops both (runtime/learner.py "
-                   "and runtime/online.py append after a resume without rewriting the file)")
 def test_a_row_appended_after_a_torn_line_is_kept(tmp_path):
     path = tmp_path / "metrics.jsonl"
     checkpoint.write_jsonl(path, [{"iteration": 0}, {"iteration": 1}])

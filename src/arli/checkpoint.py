@@ -78,14 +78,22 @@ def write_jsonl(path: str | Path, records: list[dict]) -> None:
 
 
 def append_jsonl(path: str | Path, record: dict) -> None:
-    """Append one record (a torn last line is dropped by `read_jsonl`)."""
-    with open(path, "a") as f:
-        f.write(json.dumps(record) + "\n")
+    """Append one record on a line of its own and fsync it. A torn last line (a write cut short) is
+    ended first, so the new record never joins it; `read_jsonl` then drops only the fragment."""
+    with open(path, "ab") as f:
+        if f.tell() > 0:
+            with open(path, "rb") as r:
+                r.seek(-1, os.SEEK_END)
+                if r.read(1) != b"\n":
+                    f.write(b"\n")
+        f.write((json.dumps(record) + "\n").encode())
         f.flush()
+        os.fsync(f.fileno())
 
 
 def read_jsonl(path: str | Path, max_iteration: int | None = None) -> list[dict]:
-    """Records of a JSONL file, skipping a torn last line and those past `max_iteration`."""
+    """Records of a JSONL file, skipping lines that do not parse (a torn write: `append_jsonl` ends
+    it before the next record) and those past `max_iteration`."""
     out = []
     if not Path(path).exists():
         return out

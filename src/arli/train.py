@@ -185,6 +185,11 @@ def _open_runs(runs: list[_Run], template: TrainState, resume: bool, digest: str
                 )
             done.add(meta["iteration"])
             r.history = checkpoint.read_jsonl(r.metrics, max_iteration=meta["iteration"])
+            if not r.history or r.history[-1].get("iteration") != meta["iteration"]:
+                raise ConfigError(
+                    f"{r.metrics} lacks the rows up to its checkpoint's iteration {meta['iteration']} (last row: "
+                    f"{r.history[-1].get('iteration') if r.history else 'none'}); restore the file or start a new run directory"
+                )
         else:
             if resume and r.dir.exists():
                 print(f"no checkpoint in {r.dir}; starting a new run")
