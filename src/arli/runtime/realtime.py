@@ -204,6 +204,7 @@ class Runtime:
     def __init__(self, robot: Robot, engine: Engine, config: RealtimeConfig, hooks: Hooks = Hooks()):
         self.robot, self.engine, self.config, self.T = robot, engine, config, engine.timing
         self.hooks = hooks
+        self._keep = self.T.H + self.T.d + 2 * self.T.cycle_length  # observations the worker may still ask for
         self.clock = TickClock()
         self.history: dict[tuple[int, int], np.ndarray] = {}  # (episode, step) -> observation
         self.rewards: dict[int, float] = {}  # the episode's summed env reward at each tick (control loop only)
@@ -365,9 +366,8 @@ class Runtime:
             o, t = self._new_episode(episode), 0
         if t > 0 and o.step != prev_step + 1:  # the robot did not step exactly once since the last tick
             self.stale_obs += 1
-        keep = self.T.H + self.T.d + 2 * self.T.cycle_length  # observations the worker may still ask for
         self.history[(episode, t)], self.rewards[t] = o.obs, o.reward
-        self.history.pop((episode, t - keep), None)
+        self.history.pop((episode, t - self._keep), None)
         played = self.engine.action(t, self.robot.hold())
         self._act(played.action, target)
         self.played.append((episode, t, played))
