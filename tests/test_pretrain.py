@@ -100,3 +100,26 @@ def test_an_expert_that_solves_nothing_stops_the_pipeline_with_the_next_recipe(t
                   "--demos.num-envs", "4", "--demos.num-steps", "24"])
     err = capsys.readouterr().err.strip().splitlines()
     assert code.value.code == 2 and len(err) == 1 and err[0].startswith("arli pretrain: error: stage 1/3")
+
+
+def test_pretrain_runs_ppo_on_one_host_device_per_core_and_records_the_count(tmp_path):
+    """`arli pretrain` in a new process splits PPO over one XLA host device per core it may use (or
+    the count XLA_FLAGS gives); a process whose JAX already runs keeps its count, and asking for
+    another is a clear error."""
+    import os
+    import subprocess
+    import sys
+
+    from arli import procs
+
+    code = "from arli import procs; import jax; print(procs.host_devices(), jax.device_count())"
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env).stdout.split()
+    assert out == [str(len(os.sched_getaffinity(0)))] * 2
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         env=env | {"XLA_FLAGS": f"{procs.DEVICE_FLAG}=3"}).stdout.split()
+    assert out == ["3", "3"]
+    have = jax.device_count()  # this process's JAX has started
+    assert procs.host_devices() == have == procs.host_devices(have)
+    with pytest.raises(ValueError, match="XLA_FLAGS"):
+        procs.host_devices(have + 1)

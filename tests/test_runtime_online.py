@@ -23,7 +23,9 @@ from arli.runtime import learner as L
 from arli.runtime import online
 from arli.runtime.handles import LocalLearner
 from arli.runtime.labels import CallbackLabeler, EnvLabeler, KeyLabeler, LabeledRobot
+from arli.runtime import session
 from arli.runtime.robot import SimulatedRobot
+from arli.runtime.server import PolicyServer, ServerConfig
 from conftest import TraceEnv
 
 O, A, D, W = 3, 2, 2, 2  # obs, action, delay, noise sizes of the synthetic episodes
@@ -338,7 +340,24 @@ def test_arli_online_end_to_end_records_episodes_trains_syncs_and_resumes(tmp_pa
     cpus = sorted(os.sched_getaffinity(0))
     split = ["--split-cores"] if len(cpus) >= 2 else []
     duration2 = min(20.0, max(2.0, start_s / 6))  # a few episodes and one more block of updates
-    cli.main(["online", "--run-dir", str(run), "--resume", "debug-toy", "--duration-s", f"{duration2:.1f}", *split])
+    server = PolicyServer(session.local_backend("toy", None), ServerConfig(port=0))  # the base policy behind `arli serve`
+    port = server.start()
+    try:  # the second session's base policy is behind the server
+        cli.main(["online", "--run-dir", str(run), "--resume", "debug-toy", "--duration-s", f"{duration2:.1f}",
+                  "--server", f"127.0.0.1:{port}", *split])
+        assert server.connections >= 1
+        deadline = time.monotonic() + 10
+        while server.num_clients() and time.monotonic() < deadline:  # the session let go of its connection
+            time.sleep(0.05)
+        assert server.num_clients() == 0
+        # `arli robot --run-dir` plays the trained pi_rl (its mean) with the run's delays, through the server too
+        cli.main(["robot", "--run-dir", str(run), "--server", f"127.0.0.1:{port}", "--duration-s", "2",
+                  "--out", str(tmp_path / "play.json")])
+    finally:
+        server.stop()
+    report = json.loads((tmp_path / "play.json").read_text())
+    assert report["pi_rl"] == f"{run} (mean)" and report["backend"] == f"server 127.0.0.1:{port}"
+    assert (report["d"], report["d_rl"]) == (4, 1) and report["chunks"] > 0 and report["deadline_misses"] == 0
     assert sorted(os.sched_getaffinity(0)) == cpus, "the actor's cores are restored after the session"
     eps2 = _episodes(run)
     s2 = json.loads((run / "summary.json").read_text())

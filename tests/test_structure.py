@@ -118,3 +118,27 @@ def test_the_graph_holds_lazy_imports():
     g = graph()
     # `arli.cli` imports `arli.train` inside a function only
     assert "arli.train" in g["arli.cli"]
+
+
+TORCH_MODULES = {"arli.policies.lerobot", "arli.policies.smolvlm_local"}
+"""The only modules that import torch, transformers or lerobot (the VLA backend, in its own process)."""
+
+
+def test_torch_stays_in_the_vla_backend():
+    heavy = ("torch", "transformers", "tokenizers", "lerobot")
+    found = set()
+    for m, p in modules().items():
+        for node in ast.walk(ast.parse(p.read_text())):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+            if any(n.split(".")[0] in heavy for n in names):
+                found.add(m)
+    assert found == TORCH_MODULES
+    # and importing arli's JAX core, its runtime and its CLI loads none of them
+    import subprocess
+    import sys
+
+    code = ("import sys, arli.cli, arli.train, arli.runtime.online, arli.runtime.server, arli.runtime.cli; "
+            f"print(sorted(m for m in {heavy!r} if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]", out

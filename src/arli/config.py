@@ -3,11 +3,38 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import Literal
+import types
+import typing
+import warnings
+from typing import Any, Literal
 
 
 class ConfigError(ValueError):
     """A configuration that cannot run; the message says what to change."""
+
+
+def from_dict(cls: type, values: dict[str, Any]) -> Any:
+    """Rebuild a saved (`dataclasses.asdict`) config of dataclass `cls`: nested configs (also
+    optional ones) rebuilt by their annotated type, lists back to tuples; unknown fields are dropped
+    with a warning, missing ones take their defaults."""
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    extra = sorted(set(values) - names)
+    if extra:
+        warnings.warn(f"saved {cls.__name__} has fields this version does not know ({', '.join(extra)}); ignoring them")
+    kwargs = {}
+    for k, v in values.items():
+        if k not in names:
+            continue
+        t = hints[k]
+        options = typing.get_args(t) if typing.get_origin(t) in (typing.Union, types.UnionType) else (t,)
+        sub = next((o for o in options if dataclasses.is_dataclass(o)), None)
+        if isinstance(v, dict) and sub is not None:
+            v = from_dict(sub, v)
+        elif isinstance(v, list) and any(typing.get_origin(o) is tuple or o is tuple for o in options):
+            v = tuple(v)
+        kwargs[k] = v
+    return cls(**kwargs)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -111,9 +111,10 @@ class RolloutSpec:
             return (0,)
         return (0, obs_dim + (self.timing.d * action_dim if self.rl_state == "full" else 0))
 
-    def w_dim(self, action_dim: int) -> int:
-        """Size of pi_rl's output (w, or a_res for residual RL)."""
-        return action_dim if self.residual else dsrl.w_dim(self.noise, self.timing.H, action_dim)
+    def w_dim(self, action_dim: int, noise_dim: int | None = None) -> int:
+        """Size of pi_rl's output (w, or a_res for residual RL); `noise_dim` is the size of one step of
+        the base policy's noise where it differs from the action's (a VLA's padded `max_action_dim`)."""
+        return action_dim if self.residual else dsrl.w_dim(self.noise, self.timing.H, noise_dim or action_dim)
 
     @property
     def transitions_per_cycle(self) -> int:
@@ -185,7 +186,8 @@ def initial_committed(timing: Timing, hold: jax.Array, action_dim: int) -> tuple
 def choose_w(spec: RolloutSpec, agent, act_mode: ActMode | jax.Array, s_rl, action_dim: int, key) -> jax.Array:
     """The noise w of one decision: pi_rl sampled (`policy`) or its mean (`mean`), the warm-up
     distribution (`warmup`) or the base policy's N(0, I) (`base`); `act_mode` a name or its
-    `mode_index`."""
+    `mode_index`. `action_dim` is the size of one step of the noise (the policy's action size, or
+    a VLA's padded noise size)."""
     H = spec.timing.H
     return _by_mode(act_mode, {
         "policy": lambda: sac.sample_actions(agent, s_rl, key),

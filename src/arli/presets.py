@@ -9,7 +9,7 @@ from typing import Literal
 from arli.agents import dsrl, residual
 from arli.agents.dsrl import NoiseConfig
 from arli.agents.sac import SACConfig
-from arli.config import ConfigError, Timing
+from arli.config import ConfigError, Timing, from_dict
 from arli.policies.rtc import RTCConfig
 
 
@@ -166,23 +166,4 @@ def get_preset(name: str) -> FinetuneConfig:
 
 def config_from_dict(d: dict) -> FinetuneConfig:
     """Rebuild a saved config; unknown fields are dropped with a warning, missing ones take defaults."""
-    import warnings
-
-    from arli.agents.dsrl import NoiseConfig as _Noise
-
-    nested = {"timing": Timing, "noise": _Noise, "rtc": RTCConfig, "sac": SACConfig, "residual_sac": SACConfig}
-
-    def build(cls, values: dict):
-        names = {f.name for f in dataclasses.fields(cls)}
-        extra = sorted(set(values) - names)
-        if extra:
-            warnings.warn(f"saved {cls.__name__} has fields this version does not know ({', '.join(extra)}); ignoring them")
-        kwargs = {k: v for k, v in values.items() if k in names}
-        for k, sub in nested.items():
-            if cls is FinetuneConfig and isinstance(kwargs.get(k), dict):
-                kwargs[k] = build(sub, kwargs[k])
-        if cls is FinetuneConfig and "seeds" in kwargs:
-            kwargs["seeds"] = tuple(kwargs["seeds"])
-        return cls(**kwargs)
-
-    return build(FinetuneConfig, d)
+    return from_dict(FinetuneConfig, d)

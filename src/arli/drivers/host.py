@@ -57,16 +57,19 @@ class Played:
     late) or `hold` (late and nothing left to play)."""
 
 
-def make_pi_rl(spec: RolloutSpec, act_mode: ActMode, action_dim: int) -> tuple[Callable, Callable | None]:
+def make_pi_rl(spec: RolloutSpec, act_mode: ActMode, action_dim: int, noise_dim: int | None = None
+               ) -> tuple[Callable, Callable | None]:
     """Jitted `pi(agent, s_rl, key) -> w` for an act mode (the simulator's `choose_w`), and for
     residual RL (whose chunks come from the base policy's own noise) the per-step
-    `edit(agent, x, key) -> a_res` on x = (s_t, a_t) (the simulator's `residual_edit`)."""
+    `edit(agent, x, key) -> a_res` on x = (s_t, a_t) (the simulator's `residual_edit`). `noise_dim`:
+    one step of the base policy's noise, where it is not `action_dim` (a VLA's padded noise)."""
     if act_mode not in mdp.ACT_MODES:
         raise ConfigError(f"act_mode must be one of {'|'.join(mdp.ACT_MODES)}, got {act_mode!r}")
+    N = noise_dim or action_dim
     if not spec.residual:
-        return jax.jit(lambda agent, s_rl, key: mdp.choose_w(spec, agent, act_mode, s_rl, action_dim, key)), None
+        return jax.jit(lambda agent, s_rl, key: mdp.choose_w(spec, agent, act_mode, s_rl, N, key)), None
     b_w = spec.b_w
-    decide = jax.jit(lambda agent, s_rl, key: mdp.choose_w(spec, agent, "base", s_rl, action_dim, key))
+    decide = jax.jit(lambda agent, s_rl, key: mdp.choose_w(spec, agent, "base", s_rl, N, key))
     edit = jax.jit(lambda agent, x, key: mdp.residual_edit(agent, act_mode, x, key, action_dim,
                                                            agent.config.b_w if agent is not None else b_w))
     return decide, edit
@@ -82,21 +85,26 @@ class Engine:
     def __init__(self, spec: RolloutSpec, backend: BasePolicy, agent: sac.SACAgent | None = None,
                  act_mode: ActMode = "base", rtc_scale: float = 1.0):
         m = backend.metadata
-        if m.H != spec.timing.H or m.noise_shape != (m.H, m.action_dim):
+        if m.H != spec.timing.H or len(m.noise_shape) != 2 or m.noise_shape[0] != m.H:
             raise ConfigError(
                 f"base policy has H={m.H}, noise {m.noise_shape} but the rollout spec has H={spec.timing.H}; "
                 f"set --timing.H {m.H}"
             )
+        if spec.residual and m.noise_shape[1] != m.action_dim:
+            raise ConfigError(f"residual RL edits the base policy's actions; this base's noise {m.noise_shape} is not "
+                              f"its chunk ({m.H}, {m.action_dim}), so its own noise cannot be drawn here; use a noise-space method")
         if act_mode in ("policy", "mean") and agent is None:
             raise ConfigError(f"act_mode={act_mode!r} needs a trained agent; use 'base' or 'warmup' without one")
         self.spec, self.timing, self.backend, self.agent = spec, spec.timing, backend, agent
-        self.A = m.action_dim
+        self.A, self.N = m.action_dim, m.noise_shape[1]
+        self.w_dim = spec.w_dim(self.A, self.N)
+        """Size of pi_rl's output: its noise latent (or a residual edit)."""
         self.act_mode = act_mode
-        self._pis = {act_mode: make_pi_rl(spec, act_mode, self.A)}
+        self._pis = {act_mode: make_pi_rl(spec, act_mode, self.A, self.N)}
         self._pi, self._edit = self._pis[act_mode]
         self._rl_state = jax.jit(functools.partial(mdp.rl_state, spec))
         self._residual_state = jax.jit(functools.partial(mdp.residual_state, spec))
-        self._chunk_noise = jax.jit(lambda w: dsrl.to_chunk_noise(w, spec.noise, spec.timing.H, self.A))
+        self._chunk_noise = jax.jit(lambda w: dsrl.to_chunk_noise(w, spec.noise, spec.timing.H, self.N))
         T = self.timing
         self._prefix = None
         if spec.rtc is not None:
@@ -114,7 +122,7 @@ class Engine:
         if act_mode in ("policy", "mean") and agent is None:
             raise ConfigError(f"act_mode={act_mode!r} needs a trained agent; use 'base' or 'warmup' without one")
         if act_mode not in self._pis:
-            self._pis[act_mode] = make_pi_rl(self.spec, act_mode, self.A)
+            self._pis[act_mode] = make_pi_rl(self.spec, act_mode, self.A, self.N)
         self.agent, self.act_mode = agent, act_mode
         self._pi, self._edit = self._pis[act_mode]
 
@@ -241,7 +249,7 @@ class Engine:
         return np.asarray(self._timed("pi_rl", self._edit, self.agent, x, key), np.float32)
 
     def denoise(self, context: Any, w: jax.Array, guidance: rtc.Guidance | None) -> np.ndarray:
-        """The chunk `[H, A]` from w (expanded to `[H, A]` noise), RTC-guided if given (timed as `denoise`)."""
+        """The chunk `[H, A]` from w (expanded to the policy's `[H, N]` noise), RTC-guided if given (timed as `denoise`)."""
         noise = np.asarray(self._chunk_noise(jnp.asarray(w)), np.float32)
         return self._timed("denoise", self.backend.denoise, context, noise, guidance)
 

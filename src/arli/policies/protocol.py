@@ -41,9 +41,14 @@ class PolicyMetadata:
     action_dim: int
     """Size of one action; a chunk is `[H, action_dim]`."""
     obs_shape: tuple[int, ...]
-    """Shape of the observation `encode` takes (flat vectors for arli's flow policies)."""
+    """Shape of the observation `encode` takes (flat vectors for arli's flow policies); with
+    `obs_features`, the shape of its state vector."""
     obs_dtype: str = "float32"
     """Dtype of the observation."""
+    obs_features: dict[str, dict] = dataclasses.field(default_factory=dict)
+    """Empty: the observation is one array of `obs_shape`. Else it is a map `{key: value}` with these
+    keys, each `{"shape": [...], "dtype": ...}` (a VLA: state, camera frames as uint8 `[h, w, 3]`,
+    and `"task"` of dtype `"str"`, which may be left out for the server's default task)."""
     noise_shape: tuple[int, ...] = ()
     """Shape of the noise `w` (`x_0`) `denoise` takes; `(H, action_dim)` when left empty."""
     time_convention: str = TIME_CONVENTION
@@ -62,6 +67,8 @@ class PolicyMetadata:
             object.__setattr__(self, "noise_shape", (self.H, self.action_dim))
         object.__setattr__(self, "obs_shape", tuple(int(x) for x in self.obs_shape))
         object.__setattr__(self, "noise_shape", tuple(int(x) for x in self.noise_shape))
+        object.__setattr__(self, "obs_features", {str(k): {"shape": [int(x) for x in f["shape"]], "dtype": str(f["dtype"])}
+                                                  for k, f in self.obs_features.items()})
 
     @property
     def chunk_shape(self) -> tuple[int, int]:
@@ -90,8 +97,9 @@ class BasePolicy(Protocol):
 
     metadata: PolicyMetadata
 
-    def encode(self, obs: np.ndarray) -> Any:
-        """Backbone on one observation -> an opaque context (blocks until it is computed)."""
+    def encode(self, obs: np.ndarray | dict[str, Any]) -> Any:
+        """Backbone on one observation (an array, or a map for `obs_features`) -> an opaque context
+        (blocks until it is computed)."""
         ...
 
     def denoise(self, context: Any, w: np.ndarray, guidance: rtc.Guidance | None = None) -> np.ndarray:
@@ -115,8 +123,11 @@ def check_finite(name: str, a: np.ndarray) -> None:
         raise ValueError(f"{name} holds {bad} non-finite value{'s' if bad != 1 else ''} (NaN or inf); send finite numbers")
 
 
-def check_obs(meta: PolicyMetadata, obs: Any) -> np.ndarray:
-    """`obs` as an array of the metadata's shape and dtype, or a ValueError saying what was expected."""
+def check_obs(meta: PolicyMetadata, obs: Any) -> np.ndarray | dict[str, Any]:
+    """`obs` as an array of the metadata's shape and dtype (or, with `obs_features`, a map of such
+    arrays and the task string), or a ValueError saying what was expected."""
+    if meta.obs_features:
+        return _check_obs_map(meta.obs_features, obs)
     a = np.asarray(obs)
     if a.shape != meta.obs_shape:
         raise ValueError(f"obs has shape {a.shape}, the policy takes {meta.obs_shape}")
@@ -124,6 +135,45 @@ def check_obs(meta: PolicyMetadata, obs: Any) -> np.ndarray:
         raise ValueError(f"obs has dtype {a.dtype}, the policy takes real numbers ({meta.obs_dtype})")
     check_finite("obs", a)
     return a.astype(meta.obs_dtype, copy=False)
+
+
+def _check_obs_map(features: dict[str, dict], obs: Any) -> dict[str, Any]:
+    if not isinstance(obs, dict):
+        raise ValueError(f"obs must be a map with keys {sorted(features)}, got {type(obs).__name__}")
+    extra = sorted(set(map(str, obs)) - set(features))
+    if extra:
+        raise ValueError(f"obs has keys {extra} the policy does not take; it takes {sorted(features)}")
+    out: dict[str, Any] = {}
+    for key, f in features.items():
+        if f["dtype"] == "str":
+            if key in obs and not isinstance(obs[key], str):
+                raise ValueError(f"obs[{key!r}] must be a string, got {type(obs[key]).__name__}")
+            if key in obs:
+                out[key] = obs[key]
+            continue
+        if key not in obs:
+            raise ValueError(f"obs lacks {key!r} of shape {tuple(f['shape'])} ({f['dtype']})")
+        a = np.asarray(obs[key])
+        if a.shape != tuple(f["shape"]) or not np.issubdtype(a.dtype, np.number) or np.issubdtype(a.dtype, np.complexfloating):
+            raise ValueError(f"obs[{key!r}] has shape {a.shape} and dtype {a.dtype}, the policy takes "
+                             f"{tuple(f['shape'])} ({f['dtype']})")
+        check_finite(f"obs[{key!r}]", a)
+        out[key] = a.astype(f["dtype"], copy=False)
+    return out
+
+
+def example_obs(meta: PolicyMetadata) -> np.ndarray | dict[str, Any]:
+    """An observation of the policy's shapes, all zeros (a map without the task for `obs_features`)."""
+    if meta.obs_features:
+        return {k: np.zeros(f["shape"], f["dtype"]) for k, f in meta.obs_features.items() if f["dtype"] != "str"}
+    return np.zeros(meta.obs_shape, meta.obs_dtype)
+
+
+def as_wire_obs(obs: Any) -> np.ndarray | dict[str, Any]:
+    """An observation as it crosses the wire: an array, or a map of arrays and strings."""
+    if isinstance(obs, dict):
+        return {str(k): (v if isinstance(v, str) else np.asarray(v)) for k, v in obs.items()}
+    return np.asarray(obs)
 
 
 def check_noise(meta: PolicyMetadata, w: Any) -> np.ndarray:

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from arli import checkpoint
+from arli import checkpoint, procs
 from arli.config import ConfigError
 from arli.envs.delayed import DelayedObs
 from arli.envs.kinetix import KinetixConfig, make_kinetix
@@ -40,6 +40,10 @@ class PretrainConfig:
 
     level: str = "l/mjc_swimmer"
     """Packaged level name or level JSON path."""
+    devices: int | None = None
+    """XLA host devices PPO's batch is split over (None: one per CPU core this process may use, or
+    the count JAX already runs with). A PPO run differs across device counts, so the count is
+    recorded in the expert and its model card, and an interrupted expert continues only on its own."""
     work_dir: str = "runs/pretrain"
     """Stage outputs go to <work_dir>/<level>/ (expert, demos, policy, model card)."""
     ppo: ppo.PPOConfig = ppo.PPOConfig()
@@ -228,10 +232,14 @@ def pretrain_auto(cfg: PretrainConfig) -> tuple[Path, PretrainConfig]:
 
 def pretrain(cfg: PretrainConfig) -> Path:
     """Run (or continue) the pipeline; returns the path of the BC base policy."""
+    try:
+        devices = procs.host_devices(cfg.devices)
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
     out = _level_dir(cfg)
     out.mkdir(parents=True, exist_ok=True)
     _check_work_dir(out, cfg)
-    checkpoint.write_json(out / "pretrain_config.json", checkpoint.config_record(cfg))
+    checkpoint.write_json(out / "pretrain_config.json", checkpoint.config_record(cfg) | {"devices": devices})
     expert_path, demos_path, policy_path = out / "expert.msgpack", out / "demos.npz", out / "policy.msgpack"
     t0 = time.time()
     if not expert_path.exists():
@@ -240,6 +248,11 @@ def pretrain(cfg: PretrainConfig) -> Path:
             env = _with_start_states(cfg, env, out / "shooting.npz")
         print(f"[1/3] PPO expert on {cfg.level} (observation delay {cfg.expert_obs_delay}): {cfg.ppo.total_timesteps} steps")
         ckpt = out / "expert.ckpt.msgpack"  # an interrupted expert continues from here
+        started_on = checkpoint.read_meta(ckpt).get("devices") if ckpt.exists() else None
+        if started_on is not None and started_on != devices:
+            raise ConfigError(f"{ckpt} was trained on {started_on} XLA host device(s), this process has {devices}; "
+                              f"continue it with --devices {started_on} (a PPO run differs across device counts)")
+        print(f"      on {devices} XLA host device(s)")
         init, init_meta = None, {}
         if cfg.expert_init:
             if Path(cfg.expert_init).resolve() == expert_path.resolve():
@@ -251,7 +264,7 @@ def pretrain(cfg: PretrainConfig) -> Path:
         result = ppo.evaluate(_expert_env(cfg), model, cfg.expert_eval_episodes, seed=cfg.seed + 1)
         meta = {"env": {"level": cfg.level, "max_steps": 256, "obs_delay": cfg.expert_obs_delay,
                         "dense_scale": cfg.expert_dense_scale, "start_solutions": cfg.expert_start_solutions,
-                        "start_prob": cfg.expert_start_prob}, "seed": cfg.seed,
+                        "start_prob": cfg.expert_start_prob}, "seed": cfg.seed, "devices": devices,
                 "env_steps": history["env_steps"][-1] + init_meta.get("env_steps", 0), **result}
         if cfg.expert_init:
             meta["init"] = {"path": cfg.expert_init, "env_steps": init_meta.get("env_steps")}
@@ -285,7 +298,8 @@ def pretrain(cfg: PretrainConfig) -> Path:
                                        epochs=cfg.bc_epochs, lr=cfg.bc_lr, batch_size=cfg.bc_batch_size)
         meta = {
             "env": f"kinetix/{cfg.level}", "expert": {k: v for k, v in expert_meta.items() if k.startswith("eval/")},
-            "expert_env_steps": expert_meta.get("env_steps"), "expert_init": expert_meta.get("init"), "demo_samples": int(data["obs"].shape[0]),
+            "expert_env_steps": expert_meta.get("env_steps"), "expert_devices": expert_meta.get("devices"),
+            "expert_init": expert_meta.get("init"), "demo_samples": int(data["obs"].shape[0]),
             "demo_expert_success": demo_stats.get("expert_success_rate"), "env_action_noise": cfg.env_action_noise,
             "expert_obs_delay": cfg.expert_obs_delay, "expert_dense_scale": cfg.expert_dense_scale, "bc_epochs": cfg.bc_epochs,
             "bc_loss_mask": "positions past an episode's end are left out of the loss", "bc_loss": [float(x) for x in losses], "seed": cfg.seed,
@@ -318,7 +332,7 @@ def model_card(policy_path: Path, success_by_delay: dict, episodes: int, cfg: Pr
     return f"""# Base policy for {meta.get('env')}
 
 - Expert: PPO (2x256 tanh MLPs, dense distance reward on at scale {meta.get('expert_dense_scale') or "0.1 (the level's)"}),
-  {meta.get('expert_env_steps')} env steps{cont}, acting on
+  {meta.get('expert_env_steps')} env steps{cont} on {meta.get('expert_devices') or '?'} XLA host device(s), acting on
   (s_(t-k), a_(t-k:t)) with observation delay k = {meta.get('expert_obs_delay', 0)};
   solve rate {meta.get('expert', {}).get('eval/solve_rate')} deterministic and {meta.get('expert', {}).get('eval/solve_rate_stochastic')} with sampled actions
   over {meta.get('expert', {}).get('eval/episodes', 256)} episodes from the level's start (sparse reward).{start}

@@ -337,7 +337,7 @@ def train_ppo(
     def save(runner, it):
         if checkpoint_path is not None:
             host = jax.device_get(runner)
-            checkpoint.save(checkpoint_path, host, {"iteration": it, "history": history}, config=record)
+            checkpoint.save(checkpoint_path, host, {"iteration": it, "history": history, "devices": jax.device_count()}, config=record)
 
     runner = _shard_envs(runner, config.num_envs)
     t0 = time.perf_counter()

@@ -20,8 +20,17 @@ from arli.runtime import realtime, session
 
 @dataclasses.dataclass(frozen=True)
 class Serve:
-    """Serve a base flow policy over websocket (openpi-compatible infer, split encode/denoise)."""
+    """Serve a base policy over websocket (openpi-compatible infer, split encode/denoise): an arli flow
+    policy, or a LeRobot SmolVLA checkpoint (`--backend lerobot --policy-path DIR`, docs/vla.md)."""
 
+    backend: Literal["flow", "lerobot"] = "flow"
+    """`flow`: an arli flow policy in JAX; `lerobot`: a LeRobot SmolVLA checkpoint in torch (its own environment)."""
+    policy_path: str | None = None
+    """With --backend lerobot: the checkpoint directory (`config.json`, weights, processor files)."""
+    task: str = ""
+    """With --backend lerobot: the task string used when a request brings none."""
+    device: str | None = None
+    """With --backend lerobot: torch device (default cuda if present, else cpu)."""
     env: str = "kinetix/l/mjc_swimmer"
     """Task whose shipped base policy is served (ignored with --base-policy)."""
     base_policy: str | None = None
@@ -38,6 +47,24 @@ class Serve:
     """Require `Authorization: Api-Key <key>` from every client (openpi-client's `api_key`)."""
 
 
+def serve_backend(args: Serve):
+    """The backend `arli serve` serves: the flow policy of --env / --base-policy, or the LeRobot
+    checkpoint of --policy-path; slowed by --backbone-latency-ms per encode if set."""
+    if args.backend == "flow":
+        return session.local_backend(args.env, args.base_policy, args.backbone_latency_ms)
+    if args.policy_path is None:
+        raise ConfigError("--backend lerobot needs --policy-path DIR (a LeRobot checkpoint directory)")
+    try:
+        from arli.policies.lerobot import LeRobotBackend
+    except ImportError as err:
+        raise ConfigError(f"--backend lerobot needs torch and lerobot in this environment ({err}); install them as "
+                          "docs/vla.md says") from None
+    from arli.policies.protocol import SlowBackend
+
+    backend = LeRobotBackend(args.policy_path, device=args.device, task=args.task)
+    return SlowBackend(backend, encode_ms=args.backbone_latency_ms) if args.backbone_latency_ms else backend
+
+
 def serve(args: Serve) -> None:
     """Serve until interrupted."""
     from arli.runtime.server import PolicyServer, ServerConfig, check_port_free
@@ -46,13 +73,17 @@ def serve(args: Serve) -> None:
         check_port_free(args.host, args.port)  # before the warm-up, which takes a while
     except OSError as err:
         raise ConfigError(str(err)) from None
-    backend = session.local_backend(args.env, args.base_policy, args.backbone_latency_ms)
+    backend = serve_backend(args)
     backend.warmup(5.0)
     server = PolicyServer(backend, ServerConfig(host=args.host, port=args.port, api_key=args.api_key,
                                                 max_contexts_per_client=args.max_contexts_per_client))
+    server.start()  # "serving" is printed once it listens
     print(f"serving {backend.metadata.name} (H={backend.metadata.H}, A={backend.metadata.action_dim}) "
-          f"on ws://{args.host}:{args.port}")
-    server.serve_forever()
+          f"on ws://{args.host}:{server.port}", flush=True)
+    try:
+        server.wait()
+    except KeyboardInterrupt:
+        server.stop()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -79,24 +110,39 @@ class RobotArgs:
     """What pi_rl sees (ARLI: full)."""
     out: str | None = None
     """Write the report as JSON to this file."""
+    run_dir: str | None = None
+    """An `arli online` run directory: play its trained pi_rl with the run's method, env, base policy and
+    recorded delays (--server / --robot still say where the base policy and the robot are)."""
+    act_mode: Literal["mean", "policy"] = "mean"
+    """With --run-dir: pi_rl's mean noise, or noise sampled from it."""
 
 
 def robot(args: RobotArgs) -> dict:
-    """Calibrate d and d_rl, run for --duration-s, print the report."""
+    """Calibrate d and d_rl (or take a trained run's), run for --duration-s, print the report."""
     s = args.session
+    trained: dict = {}
+    d, d_rl, rate_hz = args.d, args.d_rl, args.rate_hz
+    if args.run_dir:
+        cfg, timing, agent = online_.trained_policy(args.run_dir)
+        s = dataclasses.replace(s, env=cfg.env, env_action_noise=cfg.env_action_noise, robot=s.robot or cfg.robot,
+                                base_policy=cfg.base_policy, server=s.server or cfg.server,
+                                backbone_latency_ms=s.backbone_latency_ms or cfg.backbone_latency_ms)
+        d, d_rl, rate_hz = timing["d"], timing["d_rl"], timing["rate_hz"]
+        trained = {"agent": agent, "act_mode": args.act_mode, "spec": online_.online_spec(cfg, timing["H"], online_.rl_features(cfg))}
     failure = None
-    started = lambda rt: print(f"[arli robot] d={rt.T.d}, d_rl={rt.T.d_rl} at {args.rate_hz:g} Hz "
-                               f"({'given' if args.d is not None else 'measured'}); running for {args.duration_s:g} s",
+    started = lambda rt: print(f"[arli robot] d={rt.T.d}, d_rl={rt.T.d_rl} at {rate_hz:g} Hz "
+                               f"({'given' if d is not None else 'measured'}); running for {args.duration_s:g} s",
                                file=sys.stderr, flush=True)
     try:
         report, _ = session.run(s, e=args.e, rl_state=args.rl_state, rtc=RTCConfig() if args.rtc else None,
-                                rate_hz=args.rate_hz, duration_s=args.duration_s, d=args.d, d_rl=args.d_rl,
-                                margin_ticks=args.margin_ticks, hooks=realtime.Hooks(on_start=started))
+                                rate_hz=rate_hz, duration_s=args.duration_s, d=d, d_rl=d_rl,
+                                margin_ticks=args.margin_ticks, hooks=realtime.Hooks(on_start=started), **trained)
     except RuntimeError as err:  # the run ended early: its report is still written
         if getattr(err, "report", None) is None:
             raise
         report, failure = err.report, str(err)
     report["backend"] = f"server {s.server}" if s.server else "in-process"
+    report["pi_rl"] = f"{args.run_dir} ({args.act_mode})" if args.run_dir else "base noise"
     report["backbone_latency_ms"] = s.backbone_latency_ms
     if failure:
         report["failure"] = failure

@@ -22,7 +22,7 @@ import websockets.sync.client as ws_client
 
 from arli.policies import rtc
 from arli.runtime import wire
-from arli.policies.protocol import BackendError, PolicyMetadata
+from arli.policies.protocol import BackendError, PolicyMetadata, as_wire_obs, example_obs
 
 
 class ServerError(BackendError):
@@ -112,14 +112,14 @@ class PolicyClient:
 
     def infer(self, obs: Any, noise: np.ndarray | None = None, guidance: rtc.Guidance | None = None) -> dict:
         """openpi's `infer`: `{"actions": [H, A], "server_timing": ...}` (noise drawn by the server if None)."""
-        req = {"obs": np.asarray(obs)} | self._rtc_fields(guidance)
+        req = {"obs": as_wire_obs(obs)} | self._rtc_fields(guidance)
         if noise is not None:
             req["noise"] = np.asarray(noise, np.float32)
         return self.call(req)
 
     def encode(self, obs: Any) -> int:
         """Run the backbone on the server; returns the context's handle."""
-        return int(self.call({"method": "encode", "obs": np.asarray(obs)})["context"])
+        return int(self.call({"method": "encode", "obs": as_wire_obs(obs)})["context"])
 
     def denoise(self, context: int, noise: np.ndarray, guidance: rtc.Guidance | None = None, release: bool = True) -> np.ndarray:
         """The chunk `[H, A]` from a held context (dropped after use unless `release=False`)."""
@@ -150,7 +150,7 @@ class RemoteBackend:
     def __init__(self, client: PolicyClient):
         self.client, self.metadata = client, client.metadata
 
-    def encode(self, obs: np.ndarray) -> int:
+    def encode(self, obs: np.ndarray | dict[str, Any]) -> int:
         """Backbone on the server -> context handle."""
         return self.client.encode(obs)
 
@@ -162,10 +162,14 @@ class RemoteBackend:
         """Connect again after a `ConnectionLost` (the server's contexts are gone; encode again)."""
         self.client.reconnect(timeout_s)
 
+    def close(self) -> None:
+        """Close the connection (the server frees this client's contexts)."""
+        self.client.close()
+
     def warmup(self, beta: float | None = None) -> None:
         """One round trip of every call (the server compiles on its first ones)."""
         m = self.metadata
-        ctx = self.encode(np.zeros(m.obs_shape, m.obs_dtype))
+        ctx = self.encode(example_obs(m))
         g = None if beta is None else rtc.Guidance(np.zeros(m.chunk_shape, np.float32), np.zeros(m.H, np.float32), beta)
         self.client.denoise(ctx, np.zeros(m.noise_shape, np.float32), g, release=False)
         self.denoise(ctx, np.zeros(m.noise_shape, np.float32))

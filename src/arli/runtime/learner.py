@@ -158,6 +158,27 @@ def with_actor_leaves(agent: sac.SACAgent, leaves: list[np.ndarray]) -> sac.SACA
     return agent.replace(actor=jax.tree_util.tree_unflatten(treedef, [jnp.asarray(x) for x in leaves]))
 
 
+def checkpoint_template(cfg: LearnerConfig, meta: dict) -> dict:
+    """The pytree a learner checkpoint with this metadata restores into: the agent, the buffer's
+    filled rows (`buffer_rows`) and the key."""
+    obs_dim, w_dim, rows = int(meta["obs_dim"]), int(meta["w_dim"]), int(meta.get("buffer_rows", 0))
+    buffer = replay.create(example_transition(obs_dim, w_dim), max(rows, 1))
+    buffer = buffer.replace(data=jax.tree_util.tree_map(lambda x: x[:rows], buffer.data))
+    return {"agent": sac.create(jax.random.PRNGKey(0), cfg.sac, obs_dim, w_dim), "buffer": buffer,
+            "rng": jax.random.PRNGKey(0)}
+
+
+def load_agent(cfg: LearnerConfig, run_dir: str | Path) -> sac.SACAgent:
+    """pi_rl (actor and critics) as the learner of `run_dir` last checkpointed it."""
+    ckpt = Path(run_dir) / "learner" / "checkpoint.msgpack"
+    if not ckpt.exists():
+        raise ConfigError(f"no learner checkpoint at {ckpt}: pass the directory of an `arli online` run whose learner "
+                          "has saved (it does every checkpoint_every_s and at the end of a session)")
+    tree, _ = checkpoint.load(ckpt, lambda meta: checkpoint_template(cfg, meta), config=cfg,
+                              may_differ=RESUMABLE_CHANGES, from_meta=True)
+    return tree["agent"]
+
+
 def params_digest(leaves: list[np.ndarray] | None) -> float | None:
     """A float that changes with the parameters (sum of |x| over all leaves)."""
     return None if leaves is None else float(sum(np.abs(np.asarray(x, np.float64)).sum() for x in leaves))

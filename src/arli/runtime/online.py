@@ -62,9 +62,15 @@ class OnlineConfig:
     """`module:factory` of a LeRobot robot (`arli.runtime.lerobot`) run instead of the simulated
     --env (which then only names the shipped base policy); label episodes by key or callback."""
     base_policy: str | None = None
-    """A flow policy file (default: the one shipped for --env)."""
+    """A flow policy file (default: the one shipped for --env); unused with --server."""
+    server: str | None = None
+    """`host:port` of an `arli serve` that holds the base policy (a VLA on a GPU box); default: in this process."""
+    server_timeout_s: float = 10.0
+    """Seconds a reply of --server may take before the connection counts as lost (then reconnects)."""
+    api_key: str | None = None
+    """API key --server expects (`Authorization: Api-Key <key>`)."""
     backbone_latency_ms: float = 0.0
-    """Added to every encode: emulates a VLA backbone (80 ms at 50 Hz is d = 4)."""
+    """Added to every encode (on this side of --server too): emulates a VLA backbone (80 ms at 50 Hz is d = 4)."""
     method: Literal["sync", "dsrl", "dsrl_rtc", "arli_actions", "arli_actions_rtc", "arli_state", "arli_state_rtc", "arli",
                     "arli_rtc"] = "arli"
     """How pi_rl acts (arli.methods): sync DSRL, async DSRL (+RTC), ARLI and its ablations."""
@@ -125,11 +131,14 @@ class OnlineConfig:
         if self.robot is not None and self.labeler == "env":
             raise ConfigError("a LeRobot robot has no success signal of its own: pass --labeler key (s / f on stdin) "
                               "or callback")
+        if self.server is not None and self.rl_obs != "all":
+            raise ConfigError("rl_obs='varying' reads the base policy file, which stays on the server with --server; "
+                              "use --rl-obs all")
         if self.max_episode_s is not None and self.max_episode_s <= 0:
             raise ConfigError(f"max_episode_s must be > 0 or None, got {self.max_episode_s}")
 
 
-RESUMABLE_CHANGES = ("duration_s", "labeler", "max_episode_s", "ray_address", "learner_num_gpus", "learner_restarts",
+RESUMABLE_CHANGES = ("duration_s", "labeler", "server", "server_timeout_s", "api_key", "max_episode_s", "ray_address", "learner_num_gpus", "learner_restarts",
                      "split_cores",
                      "startup_timeout_s", "verbose", "calibration_calls", "margin_ticks",
                      *(f"learner.{k}" for k in L.RESUMABLE_CHANGES))
@@ -326,7 +335,7 @@ class OnlineActor:
                 "timing": dataclasses.asdict(T), "deadline_misses": int(misses),
                 "policy_decisions": int(sum(v > 0 for v in versions))}
         record = episodes.from_decisions(self.next_index, ep["decisions"], ep["transitions"], meta, self.obs_dim,
-                                         eng.A, T.d, eng.spec.rl_state_dim(self.obs_dim, eng.A), eng.spec.w_dim(eng.A))
+                                         eng.A, T.d, eng.spec.rl_state_dim(self.obs_dim, eng.A), eng.w_dim)
         self.writer.submit(record)
         self.records.append({k: record.meta[k] for k in ("index", "success", "finished", "duration_s", "steps")})
         for d in ep["decisions"]:  # recorded: keep the counters, drop the arrays
@@ -340,6 +349,21 @@ class OnlineActor:
                   f"pi_rl v{max(versions, default=0)}; learner {s.get('phase', '?')}, {s.get('gradient_steps', 0)} steps",
                   flush=True)
         self.next_index += 1
+
+
+def trained_policy(run_dir: str | Path) -> tuple[OnlineConfig, dict, sac.SACAgent]:
+    """An `arli online` run's config, recorded timing (H, e, d, d_rl) and trained pi_rl (its learner's
+    last checkpoint), to play it (`arli robot --run-dir`)."""
+    from arli.config import from_dict
+
+    run_dir = Path(run_dir)
+    for name in ("config.json", "timing.json"):
+        if not (run_dir / name).is_file():
+            raise ConfigError(f"{run_dir} is not an `arli online` run directory (no {name}); pass the --run-dir an "
+                              "online run wrote")
+    cfg = from_dict(OnlineConfig, json.loads((run_dir / "config.json").read_text())["config"])
+    timing = json.loads((run_dir / "timing.json").read_text())
+    return cfg, timing, L.load_agent(cfg.learner, run_dir)
 
 
 def _session_seed(seed: int, first_index: int) -> int:
@@ -365,6 +389,7 @@ def run_online(cfg: OnlineConfig, run_dir: str | Path, resume: bool = False,
     seed = _session_seed(cfg.seed, first_index)
     inner, backend = session_.open_session(session_.Session(
         env=cfg.env, env_action_noise=cfg.env_action_noise, robot=cfg.robot, base_policy=cfg.base_policy,
+        server=cfg.server, server_timeout_s=cfg.server_timeout_s, api_key=cfg.api_key,
         backbone_latency_ms=cfg.backbone_latency_ms, seed=seed))
     m = backend.metadata
     spec = online_spec(cfg, m.H, rl_features(cfg))
@@ -401,7 +426,7 @@ def run_online(cfg: OnlineConfig, run_dir: str | Path, resume: bool = False,
         if not timing_path.exists():
             checkpoint.write_json(timing_path, {"H": T.H, "e": T.e, "d": T.d, "d_rl": T.d_rl, "mode": T.mode,
                                                 "rate_hz": cfg.rate_hz, "measured": cfg.d is None})
-        obs_dim, w_dim = engine.spec.rl_state_dim(inner.obs_dim, engine.A), engine.spec.w_dim(engine.A)
+        obs_dim, w_dim = engine.spec.rl_state_dim(inner.obs_dim, engine.A), engine.w_dim
         handle.start(obs_dim, w_dim)
         held["handle_started"] = True
         hello = handle.wait_ready(cfg.startup_timeout_s)
@@ -424,6 +449,7 @@ def run_online(cfg: OnlineConfig, run_dir: str | Path, resume: bool = False,
         try:
             writer.close()
         finally:
+            session_.close(backend)
             if held.get("handle_started"):
                 progress = handle.stop()
             if all_cpus:

@@ -576,9 +576,9 @@ def run(robot: Robot, backend: BasePolicy, spec: mdp.RolloutSpec, config: Realti
         probe_spec = dataclasses.replace(spec, timing=dataclasses.replace(spec.timing, d=spec.timing.d_rl))
         probe_agent, probe_mode = agent, act_mode
         if agent is None and acting is not None:  # time the network that will act
-            A = backend.metadata.action_dim
-            probe_agent = sac.create(jax.random.PRNGKey(0), acting, probe_spec.rl_state_dim(int(np.size(obs0)), A),
-                                     probe_spec.w_dim(A))
+            m = backend.metadata
+            probe_agent = sac.create(jax.random.PRNGKey(0), acting, probe_spec.rl_state_dim(int(np.size(obs0)), m.action_dim),
+                                     probe_spec.w_dim(m.action_dim, m.noise_shape[-1]))
             probe_mode = "policy"
         probe = Engine(probe_spec, backend, probe_agent, probe_mode)
         _warm(probe, obs0)

@@ -124,6 +124,8 @@ class PolicyServer:
         self._executor = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="arli-infer")
         self._clients: dict[int, collections.OrderedDict] = {}
         self._ids = itertools.count()
+        self.connections = 0
+        """Connections accepted so far."""
         self._handles = itertools.count()
         self._rng = np.random.default_rng(config.seed)
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -249,6 +251,7 @@ class PolicyServer:
 
     async def _handler(self, ws: ws_server.ServerConnection) -> None:
         cid = next(self._ids)
+        self.connections += 1
         contexts: collections.OrderedDict = collections.OrderedDict()
         self._clients[cid] = contexts
         try:
@@ -294,6 +297,11 @@ class PolicyServer:
             raise RuntimeError(f"policy server did not start listening on {self.config.host}:{self.config.port} "
                                f"within {timeout_s} s")
         return self.port
+
+    def wait(self) -> None:
+        """Block until the server started by `start()` stops."""
+        while self._thread is not None and self._thread.is_alive():
+            self._thread.join(timeout=0.5)  # a timed join lets Ctrl-C through
 
     def stop(self) -> None:
         """Stop serving (closes every connection) and wait for the server thread."""

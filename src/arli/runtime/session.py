@@ -101,6 +101,11 @@ def check_fit(backend: BasePolicy, robot: Robot, s: Session) -> None:
                           f"matching --base-policy, --env or --robot")
 
 
+def close(backend: BasePolicy) -> None:
+    """Let go of a backend's resources (a server connection); in-process policies hold none."""
+    getattr(backend, "close", lambda: None)()
+
+
 def open_session(s: Session) -> tuple[Robot, BasePolicy]:
     """The session's robot and backend, checked to fit each other."""
     robot = make_robot(s)
@@ -112,13 +117,18 @@ def open_session(s: Session) -> tuple[Robot, BasePolicy]:
 def run(s: Session, *, e: int = 4, rl_state: mdp.RLState = "full", rtc: RTCConfig | None = RTCConfig(),
         rate_hz: float = 50.0, duration_s: float = 10.0, d: int | None = None, d_rl: int | None = None,
         margin_ticks: int = 1, agent: sac.SACAgent | None = None, act_mode: mdp.ActMode = "base",
-        hooks: realtime.Hooks = realtime.Hooks()) -> tuple[dict, realtime.Runtime]:
+        hooks: realtime.Hooks = realtime.Hooks(), spec: mdp.RolloutSpec | None = None) -> tuple[dict, realtime.Runtime]:
     """Open the session, measure d and d_rl (unless given) and run the robot at the wall clock for
     `duration_s`: chunks of the policy's H executed `e` at a time, pi_rl (`agent` with `act_mode`,
-    or the base noise) seeing `rl_state`, RTC-guided with `rtc` unless None. Returns the timing
+    or the base noise) seeing `rl_state`, RTC-guided with `rtc` unless None; `spec` (a trained
+    run's: its noise, features and bound) replaces `e`, `rl_state` and `rtc`. Returns the timing
     report and the runtime (`arli.runtime.realtime.run`)."""
     robot, backend = open_session(s)
-    spec = mdp.RolloutSpec(timing=Timing.placeholder(backend.metadata.H, e), rl_state=rl_state, rtc=rtc)
+    if spec is None:
+        spec = mdp.RolloutSpec(timing=Timing.placeholder(backend.metadata.H, e), rl_state=rl_state, rtc=rtc)
     config = realtime.RealtimeConfig(rate_hz=rate_hz, duration_s=duration_s, d=d, d_rl=d_rl, margin_ticks=margin_ticks,
                                      seed=s.seed)
-    return realtime.run(robot, backend, spec, config, agent=agent, act_mode=act_mode, hooks=hooks)
+    try:
+        return realtime.run(robot, backend, spec, config, agent=agent, act_mode=act_mode, hooks=hooks)
+    finally:
+        close(backend)
