@@ -14,7 +14,6 @@ core otherwise idle.
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
 import time
 from pathlib import Path
