@@ -72,8 +72,12 @@ def compare(env, spec, policy, n_cycles, *, sim_spec=None, rtc_scale=1.0, agent=
     keys = jax.random.split(jax.random.PRNGKey(7), n_cycles)
     episode, outs = [], []
     for c in range(n_cycles):
-        log = np.asarray(cyc(policy, agent, carry, keys[c], rtc_scale, False)[0].env_state.log)  # this episode so far
+        before = carry
         carry, tr, valid, stats = cyc(policy, agent, carry, keys[c], rtc_scale, True)
+        if bool(stats["episodes"]):  # reset: this episode so far is in the cycle's env state without the auto-reset
+            log = np.asarray(cyc(policy, agent, before, keys[c], rtc_scale, False)[0].env_state.log)
+        else:  # not reset (run_cycle's carry is then the same with or without it): the one the simulator goes on with
+            log = np.asarray(carry.env_state.log)
         out = clock.cycle(keys[c])
         outs.append(out)
         assert (out.transition is not None) == bool(valid), f"cycle {c}: the simulator's transition valid={bool(valid)}"

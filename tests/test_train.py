@@ -80,9 +80,27 @@ def test_one_evaluation_program_serves_every_act_mode():
         eval_j(policy, ts.agent, keys, scale, "greedy")
 
 
-def test_resume_with_other_config_is_refused(tmp_path):
-    cfg = dataclasses.replace(CFG, env_steps=240, eval_every=160)
-    train.finetune(cfg, tmp_path / "run", progress=False)
+SHORT_CFG = dataclasses.replace(CFG, env_steps=240, eval_every=160)
+
+
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory):
+    """SHORT_CFG finetuned once, without interruption: its run directory, which the tests below
+    copy (`_short_run_in`) and then resume, inspect or damage as they would a run of their own."""
+    d = tmp_path_factory.mktemp("short") / "run"
+    train.finetune(SHORT_CFG, d, progress=False)
+    return d
+
+
+def _short_run_in(tmp_path, short_run):
+    import shutil
+
+    return shutil.copytree(short_run, tmp_path / "run")
+
+
+def test_resume_with_other_config_is_refused(tmp_path, short_run):
+    cfg = SHORT_CFG
+    _short_run_in(tmp_path, short_run)
     with pytest.raises(ValueError, match="different config"):
         train.finetune(dataclasses.replace(cfg, gamma=0.9), tmp_path / "run", resume=True, progress=False)
 
@@ -107,9 +125,10 @@ def test_a_checkpoint_from_before_a_config_field_was_added_still_loads(tmp_path)
         checkpoint.load(tmp_path / "c.msgpack", tree, config=dataclasses.replace(CFG, sac=dataclasses.replace(CFG.sac, random_shift=2)))
 
 
-def test_checkpoints_hold_only_the_filled_replay_rows(tmp_path):
-    cfg = dataclasses.replace(CFG, env_steps=240, eval_every=160, buffer_capacity=1000)
-    train.finetune(cfg, tmp_path / "run", progress=False)
+def test_checkpoints_hold_only_the_filled_replay_rows(tmp_path, short_run):
+    cfg = dataclasses.replace(SHORT_CFG, buffer_capacity=1000)
+    assert cfg == SHORT_CFG  # debug_toy's capacity: the shared run is this config's run
+    _short_run_in(tmp_path, short_run)
     meta = checkpoint.read_meta(tmp_path / "run" / "checkpoint.msgpack")
     recs = checkpoint.read_jsonl(tmp_path / "run" / "metrics.jsonl")
     assert meta["buffer_rows"] == max(recs[-1]["train/transitions"]) < cfg.buffer_capacity
@@ -122,9 +141,9 @@ def test_checkpoints_hold_only_the_filled_replay_rows(tmp_path):
 
 
 @pytest.mark.parametrize("damage", ["truncated", "garbage", "empty"])
-def test_a_damaged_checkpoint_is_refused_with_what_to_do(tmp_path, damage, capsys):
-    cfg = dataclasses.replace(CFG, env_steps=240, eval_every=160)
-    train.finetune(cfg, tmp_path / "run", progress=False)
+def test_a_damaged_checkpoint_is_refused_with_what_to_do(tmp_path, damage, capsys, short_run):
+    cfg = SHORT_CFG
+    _short_run_in(tmp_path, short_run)
     ckpt = tmp_path / "run" / "checkpoint.msgpack"
     raw = ckpt.read_bytes()
     ckpt.write_bytes({"truncated": raw[: len(raw) // 2], "garbage": b"\x00not msgpack" * 50, "empty": b""}[damage])
@@ -152,9 +171,10 @@ def test_resume_on_a_changed_base_policy_file_is_refused(tmp_path):
         train.finetune(dataclasses.replace(cfg, env_steps=400), tmp_path / "run", resume=True, progress=False)
 
 
-def test_interrupt_then_resume_loses_nothing(tmp_path, monkeypatch):
+def test_interrupt_then_resume_loses_nothing(tmp_path, monkeypatch, uninterrupted):
     cfg = dataclasses.replace(CFG, env_steps=560, eval_every=160)
-    ref = train.finetune(cfg, tmp_path / "ref", progress=False)
+    assert cfg == KILL_CFG  # the reference is the `uninterrupted` run of this config
+    _, ref, ref_rows = uninterrupted
     calls = {"n": 0}
     real = train.checkpoint.append_jsonl
 
@@ -172,7 +192,7 @@ def test_interrupt_then_resume_loses_nothing(tmp_path, monkeypatch):
     assert resumed["curve"] == ref["curve"]
     assert resumed["final_success"] == ref["final_success"]
     recs = checkpoint.read_jsonl(tmp_path / "run" / "metrics.jsonl")
-    assert [r["iteration"] for r in recs] == [r["iteration"] for r in checkpoint.read_jsonl(tmp_path / "ref" / "metrics.jsonl")]
+    assert [r["iteration"] for r in recs] == [r["iteration"] for r in ref_rows]
     # the run's wall time adds up over both sessions, row by row, and reaches the summary
     walls = [r["time/wall_s"] for r in recs]
     assert walls == sorted(walls) and resumed["wall_s"] == walls[-1] > resumed["session_wall_s"]
@@ -322,18 +342,32 @@ def test_methods_of_equal_shapes_are_grouped():
         train.setup_batch([dataclasses.replace(CFG, method="dsrl"), dataclasses.replace(CFG, method="dsrl_rtc", gamma=0.9)])
 
 
-def test_a_batch_of_methods_reproduces_each_method_run_alone(tmp_path):
-    cfg = dataclasses.replace(CFG, env_steps=400, eval_every=160, seeds=(0, 1))
+DSRL_TWO_SEEDS = dataclasses.replace(CFG, env_steps=400, eval_every=160, seeds=(0, 1), method="dsrl")
+
+
+@pytest.fixture(scope="module")
+def dsrl_two_seeds(tmp_path_factory):
+    """DSRL_TWO_SEEDS finetuned alone, once for the module: (its run directory, summary)."""
+    d = tmp_path_factory.mktemp("dsrl_two_seeds") / "dsrl"
+    return d, train.finetune(DSRL_TWO_SEEDS, d, progress=False)
+
+
+def test_a_batch_of_methods_reproduces_each_method_run_alone(tmp_path, dsrl_two_seeds):
+    cfg = DSRL_TWO_SEEDS
     cfgs = [dataclasses.replace(cfg, method=m) for m in ("dsrl", "dsrl_rtc")]
     batch = train.finetune_batch(cfgs, [tmp_path / "batch" / c.method for c in cfgs], progress=False)
     for c, b in zip(cfgs, batch):
-        alone = train.finetune(c, tmp_path / "alone" / c.method, progress=False)
+        if c == DSRL_TWO_SEEDS:  # dsrl alone: the module's run
+            alone_dir, alone = dsrl_two_seeds
+        else:
+            alone_dir = tmp_path / "alone" / c.method
+            alone = train.finetune(c, alone_dir, progress=False)
         assert b["method"] == c.method and b["batched_with"] == [x.method for x in cfgs if x is not c]
         assert b["curve"] == alone["curve"] and b["train_curve"] == alone["train_curve"]
         env, spec, _ = train.setup(c)
         template = jax.vmap(lambda s: loop.init_state(c, env, spec, s))(np.asarray(c.seeds))
         got, _ = train.load_run_state(tmp_path / "batch" / c.method, c, template)
-        want, _ = train.load_run_state(tmp_path / "alone" / c.method, c, template)
+        want, _ = train.load_run_state(alone_dir, c, template)
         for x, y in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want)):
             np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
     # the batch resumes as one program, each method from its own run directory
@@ -343,10 +377,10 @@ def test_a_batch_of_methods_reproduces_each_method_run_alone(tmp_path):
     assert all(len(r["curve"]) > len(b["curve"]) for r, b in zip(resumed, batch))
 
 
-def test_windowed_training_success_adds_up_to_the_cumulative_rate(tmp_path):
+def test_windowed_training_success_adds_up_to_the_cumulative_rate(uninterrupted):
     cfg = dataclasses.replace(CFG, env_steps=560, eval_every=160)
-    train.finetune(cfg, tmp_path / "r", progress=False)
-    recs = checkpoint.read_jsonl(tmp_path / "r" / "metrics.jsonl")
+    assert cfg == KILL_CFG  # the `uninterrupted` run is this config's run
+    recs = uninterrupted[2]
     episodes, successes = 0, 0.0
     for r in recs:
         new = r["train/episodes"][0] - episodes
@@ -359,9 +393,9 @@ def test_windowed_training_success_adds_up_to_the_cumulative_rate(tmp_path):
         assert r["train/cumulative_episode_success"][0] == pytest.approx(successes / max(episodes, 1))
 
 
-def test_sampled_noise_evaluation_is_added_beside_the_mean_one(tmp_path):
-    cfg = dataclasses.replace(CFG, env_steps=400, eval_every=160, seeds=(0, 1))
-    plain = train.finetune(cfg, tmp_path / "plain", progress=False)
+def test_sampled_noise_evaluation_is_added_beside_the_mean_one(tmp_path, dsrl_two_seeds):
+    cfg = DSRL_TWO_SEEDS
+    plain = dsrl_two_seeds[1]  # the module's run of this config, without eval_sampled
     both = train.finetune(dataclasses.replace(cfg, eval_sampled=True), tmp_path / "both", progress=False)
     assert "curve_sampled" not in plain
     assert both["curve"] == plain["curve"] and both["train_curve"] == plain["train_curve"]  # nothing else changes
