@@ -48,10 +48,11 @@ def run_cell(name: str, out: Path, runs: Path, env_steps: int, eval_every: int) 
     subprocess.run(cmd, check=True)
 
 
-def _at(curve: list, steps: int) -> tuple[float, float] | None:
-    """(mean, stderr) of the evaluation closest to `steps` env steps (within 10%)."""
+def _at(curve: list, steps: int) -> tuple[float, float, float] | None:
+    """(mean, stderr, env steps) of the evaluation closest to `steps` env steps (within 15%: the
+    evaluations fall every 10k env steps after the warm-up's, e.g. at 22k and 48k)."""
     best = min(curve, key=lambda p: abs(p[0] - steps), default=None)
-    return (best[1], best[2]) if best is not None and abs(best[0] - steps) <= 0.1 * steps else None
+    return (best[1], best[2], best[0]) if best is not None and abs(best[0] - steps) <= 0.15 * steps else None
 
 
 def _point(rec: dict, method: str, utd: float, critics: int, env_steps: int, source: str, num_envs: int = 8) -> dict:
@@ -99,7 +100,7 @@ def _plot(summary: dict, path: Path) -> None:
     for ax, s in zip(np.atleast_1d(axes), READ_AT):
         for method, color in (("arli", "C0"), ("dsrl", "C1")):
             for critics, marker in ((2, "o"), (10, "s")):
-                pts = sorted((p["grad_steps_per_env_step"], *p[f"success_{s // 1000}k"]) for p in summary["points"]
+                pts = sorted((p["grad_steps_per_env_step"], *p[f"success_{s // 1000}k"][:2]) for p in summary["points"]
                              if p["method"] == method and p["num_critics"] == critics and p[f"success_{s // 1000}k"])
                 if pts:
                     x, y, e = zip(*pts)
