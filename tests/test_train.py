@@ -199,6 +199,32 @@ def test_interrupt_then_resume_loses_nothing(tmp_path, monkeypatch, uninterrupte
     assert resumed["updates"] == ref["updates"] == recs[-1]["iteration"] * cfg.sac.utd * cfg.num_envs
 
 
+def test_an_interrupt_before_a_blocks_metrics_row_resumes_from_the_last_checkpoint(tmp_path, monkeypatch, uninterrupted):
+    """Ctrl-C after a block trained and was evaluated but before its metrics row is written (e.g.
+    during the evaluation): no checkpoint ahead of the rows is saved, and the resume reruns that block."""
+    cfg = KILL_CFG
+    _, ref, ref_rows = uninterrupted
+    calls = {"n": 0}
+    real = train.checkpoint.append_jsonl
+
+    def interrupt_second(path, rec):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        real(path, rec)
+
+    monkeypatch.setattr(train.checkpoint, "append_jsonl", interrupt_second)
+    with pytest.raises(KeyboardInterrupt):
+        train.finetune(cfg, tmp_path / "run", progress=False)
+    monkeypatch.setattr(train.checkpoint, "append_jsonl", real)
+    rows = checkpoint.read_jsonl(tmp_path / "run" / "metrics.jsonl")
+    assert checkpoint.read_meta(tmp_path / "run" / "checkpoint.msgpack")["iteration"] == rows[-1]["iteration"]
+    resumed = train.finetune(cfg, tmp_path / "run", resume=True, progress=False)
+    assert resumed["curve"] == ref["curve"] and resumed["final_success"] == ref["final_success"]
+    assert [r["iteration"] for r in checkpoint.read_jsonl(tmp_path / "run" / "metrics.jsonl")] == \
+        [r["iteration"] for r in ref_rows]
+
+
 class _Killed(BaseException):
     """What a SIGKILL leaves: the process stops where it is and no handler runs (`finetune_batch`
     catches KeyboardInterrupt only, to save first)."""
@@ -216,13 +242,14 @@ def uninterrupted(tmp_path_factory):
 
 
 def _killed_in_second_save(tmp_path, monkeypatch):
-    """Run KILL_CFG and kill it in its second checkpoint save, before anything is written: the
+    """Run KILL_CFG and kill it in its checkpoint save of iteration 40 (the third: the first is the
+    iteration-0 checkpoint beside the base evaluation's row), before anything is written: the
     metrics row of iteration 40 is on disk, the checkpoint still at 20."""
     real, calls = train._Run.save, {"n": 0}
 
     def save(self, ts, iteration, digest):
         calls["n"] += 1
-        if calls["n"] == 2:
+        if calls["n"] == 3:
             raise _Killed
         real(self, ts, iteration, digest)
 

@@ -152,7 +152,7 @@ class _Run:
         data = jax.tree_util.tree_map(lambda x: x[:, :rows], part.buffer.data)
         meta = {"iteration": iteration, "base_policy_sha256": digest, "buffer_rows": rows}
         checkpoint.save(self.ckpt, part.replace(buffer=part.buffer.replace(data=data)), meta, config=self.cfg)
-        if self.cfg.keep_checkpoints:
+        if self.cfg.keep_checkpoints and iteration > 0:  # the actor after each evaluation
             checkpoint.save(checkpoint.kept_checkpoint_path(self.dir, iteration), part.agent.actor,
                             {"iteration": iteration, "env_steps": np.asarray(part.env_steps).tolist()}, config=self.cfg)
 
@@ -251,6 +251,9 @@ def finetune_batch(cfgs, run_dirs, resume: bool = False, progress: bool = True) 
                                  control_hz=cfg.control_hz)]
     for r in runs:
         checkpoint.write_jsonl(r.metrics, r.history)
+    if done_iters == 0:
+        save(ts, 0)  # a checkpoint always matches the last metrics row (the training programs donate `ts`)
+    saved_iters = rows_at = done_iters
 
     L = spec.timing.cycle_length
     warm_steps = math.ceil(cfg.warmup_transitions / (cfg.num_envs * spec.transitions_per_cycle)) * cfg.num_envs * L
@@ -287,14 +290,21 @@ def finetune_batch(cfgs, run_dirs, resume: bool = False, progress: bool = True) 
                     rec = _record(done_iters, r.take(ts), m, r.history[-1] if r.history else None, cfg.control_hz)
                     r.history.append(rec)
                     checkpoint.append_jsonl(r.metrics, rec)
+                rows_at = done_iters  # every run's row of this block is written; `ts` is its state
                 save(ts, done_iters)
+                saved_iters = done_iters
                 t_mark = now  # the checkpoint's writing counts towards the next row
                 bar.update(completed=done_iters, info=f"env steps {float(np.asarray(ts.env_steps).mean()):.0f}, eval/success={succ.mean():.2f}")
         except KeyboardInterrupt:
-            save(ts, done_iters)
-            print(f"\ninterrupted: checkpoint saved at iteration {done_iters}; continue with --resume")
+            # saved only where the state is the one the last metrics rows describe: mid-block it is
+            # ahead of them (or donated to the program that was running), and a resume reruns the
+            # interrupted block exactly from the last checkpoint, which matches the last row
+            if rows_at == done_iters > saved_iters:
+                save(ts, done_iters)
+                saved_iters = done_iters
+            print(f"\ninterrupted: checkpoint at iteration {saved_iters}; continue with --resume")
             raise
-    if done_iters == 0 or not all(r.ckpt.exists() for r in runs):
+    if not all(r.ckpt.exists() for r in runs):
         save(ts, done_iters)
     wall = time.time() - t0
     summaries = [_summary(r, [c.method for c in cfgs], digest, wall, num_updates) for r in runs]
