@@ -38,6 +38,7 @@ def test_pipeline_end_to_end_resumes_and_guards_its_work_dir(tmp_path):
 
     _, _, expert_meta = ppo.load_expert(out / "expert.msgpack")
     assert expert_meta["env"]["obs_delay"] == 4 and expert_meta["eval/episodes"] == 2
+    assert expert_meta["devices"] == jax.device_count()  # recorded: a PPO run differs across device counts
     data, _ = demos.load_demos(out / "demos.npz")
     policy, meta = flow.load_policy(policy_path)
     assert meta["demo_samples"] == data["obs"].shape[0] > 0 and meta["bc_epochs"] == 1
@@ -47,6 +48,7 @@ def test_pipeline_end_to_end_resumes_and_guards_its_work_dir(tmp_path):
     assert loaded.config.obs_dim == env.obs_dim and loaded.config.H == 8
     card = model_card(policy_path, {"0": {"async": 0.5, "rtc": 0.25, "sync": 0.125}}, 4, cfg)
     assert "| 0 | 0.500 | 0.250 | 0.125 |" in card and f"{meta['demo_samples']} chunks" in card
+    assert f"on {jax.device_count()} XLA host device(s)" in card
 
     # a finished pipeline skips every stage; a deleted stage is redone alone, with the same result
     mtimes = [p.stat().st_mtime_ns for p in stages]
