@@ -304,8 +304,6 @@ def finetune_batch(cfgs, run_dirs, resume: bool = False, progress: bool = True) 
                 saved_iters = done_iters
             print(f"\ninterrupted: checkpoint at iteration {saved_iters}; continue with --resume")
             raise
-    if not all(r.ckpt.exists() for r in runs):
-        save(ts, done_iters)
     wall = time.time() - t0
     summaries = [_summary(r, [c.method for c in cfgs], digest, wall, num_updates) for r in runs]
     for r, summary in zip(runs, summaries):

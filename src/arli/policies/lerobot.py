@@ -182,13 +182,14 @@ class LeRobotBackend:
         """RTC: `v + lambda(tau) J_xhat^T (W * (Y - xhat))`, `xhat = x + (1 - tau) v`, by autograd
         (without `rtc_vjp`, J = I: LeRobot's RTCProcessor, no backward pass through the expert)."""
         x = x.detach().requires_grad_(self.rtc_vjp)
-        with torch.enable_grad() if self.rtc_vjp else torch.no_grad():
+        with torch.set_grad_enabled(self.rtc_vjp):
             v = self._velocity(ctx, x, tau)
             xhat = x + (1.0 - tau) * v
             err = weights * (y - xhat)
             g = torch.autograd.grad(xhat, x, err.detach())[0] if self.rtc_vjp else err
         return v.detach() + _guidance_weight(tau, beta) * g
 
+    @torch.no_grad()  # the guided velocity turns gradients on for its own vector-Jacobian product
     def denoise(self, context: Context, w: np.ndarray, guidance: Guidance | None = None) -> np.ndarray:
         """The chunk `[H, action_dim]` from the noise `w [H, max_action_dim]`, RTC-guided if given."""
         x = torch.from_numpy(np.array(check_noise(self.metadata, w), np.float32))[None].to(self.device)
@@ -200,10 +201,9 @@ class LeRobotBackend:
             weights[0, :, :A] = torch.as_tensor(np.asarray(guidance.weights, np.float32), device=self.device)[:, None]
         for k in range(n):
             tau = k / n
-            with torch.no_grad() if guidance is None else torch.enable_grad():
-                v = (self._velocity(context, x, tau) if guidance is None
-                     else self._guided_velocity(context, x, tau, y, weights, float(guidance.beta)))
-            x = (x + (1.0 / n) * v).detach()
+            v = (self._velocity(context, x, tau) if guidance is None
+                 else self._guided_velocity(context, x, tau, y, weights, float(guidance.beta)))
+            x = x + (1.0 / n) * v
         return self.unnormalize_actions(x[:, :, :A])
 
     def reset(self) -> None:

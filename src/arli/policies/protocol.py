@@ -244,6 +244,11 @@ class FlowBackend:
                          rtc.Guidance(np.zeros(m.chunk_shape, np.float32), np.zeros(m.H, np.float32), float(beta)))
 
 
+def with_latency(backend: BasePolicy, encode_ms: float = 0.0) -> BasePolicy:
+    """`backend` with `encode_ms` added to every encode (`SlowBackend`), or as it is for 0."""
+    return SlowBackend(backend, encode_ms=encode_ms) if encode_ms else backend
+
+
 class SlowBackend:
     """Another backend with added latency per call: emulates a VLA backbone (e.g. 80 ms at 50 Hz is
     d = 4) or a slow action expert, for timing tests and benchmarks."""

@@ -59,10 +59,9 @@ def serve_backend(args: Serve):
     except ImportError as err:
         raise ConfigError(f"--backend lerobot needs torch and lerobot in this environment ({err}); install them as "
                           "docs/vla.md says") from None
-    from arli.policies.protocol import SlowBackend
+    from arli.policies.protocol import with_latency
 
-    backend = LeRobotBackend(args.policy_path, device=args.device, task=args.task)
-    return SlowBackend(backend, encode_ms=args.backbone_latency_ms) if args.backbone_latency_ms else backend
+    return with_latency(LeRobotBackend(args.policy_path, device=args.device, task=args.task), args.backbone_latency_ms)
 
 
 def serve(args: Serve) -> None:

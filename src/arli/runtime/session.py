@@ -18,7 +18,7 @@ import dataclasses
 from arli import mdp
 from arli.agents import sac
 from arli.config import ConfigError, Timing
-from arli.policies.protocol import BasePolicy
+from arli.policies.protocol import BasePolicy, with_latency
 from arli.policies.rtc import RTCConfig
 from arli.runtime import realtime
 from arli.runtime.robot import Robot
@@ -70,12 +70,11 @@ def make_backend(s: Session) -> BasePolicy:
     """The session's base policy: behind `server` (reconnecting when the connection drops), or the
     task's policy in this process; slowed down by `backbone_latency_ms` per encode if set."""
     if s.server:
-        from arli.policies.protocol import SlowBackend
         from arli.runtime.client import PolicyClient, RemoteBackend
 
         host, _, port = s.server.rpartition(":")
         remote = RemoteBackend(PolicyClient(host, int(port), timeout_s=s.server_timeout_s, api_key=s.api_key))
-        return SlowBackend(remote, encode_ms=s.backbone_latency_ms) if s.backbone_latency_ms else remote
+        return with_latency(remote, s.backbone_latency_ms)
     return local_backend(s.env, s.base_policy, s.backbone_latency_ms)
 
 
@@ -84,12 +83,11 @@ def local_backend(env: str, base_policy: str | None, backbone_latency_ms: float 
     `backbone_latency_ms` per encode if set."""
     from arli.envs import registry
     from arli.policies import flow
-    from arli.policies.protocol import FlowBackend, SlowBackend
+    from arli.policies.protocol import FlowBackend
 
     path = registry.base_policy_path(env, base_policy)
     policy, _ = flow.load_policy(path)
-    backend = FlowBackend(policy, name=path.name)
-    return SlowBackend(backend, encode_ms=backbone_latency_ms) if backbone_latency_ms else backend
+    return with_latency(FlowBackend(policy, name=path.name), backbone_latency_ms)
 
 
 def check_fit(backend: BasePolicy, robot: Robot, s: Session) -> None:
