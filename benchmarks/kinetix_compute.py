@@ -39,7 +39,15 @@ ENV_STEPS, READ_AT = 50_000, (20_000, 50_000)
 
 
 def run_cell(name: str, out: Path, runs: Path, env_steps: int, eval_every: int) -> None:
+    """Run (or resume) one cell; a cell whose summary already reaches `env_steps` is left as it is
+    (a second call would rewrite its record with the few seconds that call took)."""
     method, utd, critics, seeds = CELLS[name]
+    done = out / "cells" / name / "summary.json"
+    if done.exists():
+        rec = json.loads(done.read_text())["tasks"].get(TASK, {})
+        if method in rec.get("methods", {}) and rec.get("env_steps", 0) >= env_steps:
+            print(f"{name}: done ({done})", flush=True)
+            return
     cmd = [sys.executable, "benchmarks/kinetix_finetune.py", "--tasks", TASK, "--methods", method,
            "--workers", "1", "--env-action-noise", "0.1", "--utd", str(utd), "--num-critics", str(critics),
            "--seeds", *map(str, seeds), "--env-steps", str(env_steps), "--eval-every", str(eval_every),

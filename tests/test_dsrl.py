@@ -22,7 +22,7 @@ def test_noise_config_validation():
     with pytest.raises(ValueError, match="warmup_clip"):
         dsrl.NoiseConfig(warmup_clip=-1.0)
     with pytest.raises(ValueError, match="base_sigma"):
-        dsrl.NoiseConfig(base_sigma=0.0)
+        dsrl.NoiseConfig(base_sigma=-0.1)
     assert hash(REPEATED) == hash(dsrl.NoiseConfig())
 
 
@@ -50,6 +50,8 @@ def test_base_noise_is_the_flow_prior_unless_the_base_runs_colder():
     assert abs(float(plain.std()) - 1.0) < 0.02 and abs(float(w.std()) - 0.3) < 0.01
     np.testing.assert_allclose(w, 0.3 * plain, rtol=1e-6)
     assert dsrl.base_noise_name(REPEATED) == "N(0, I)" and dsrl.base_noise_name(cold) == "N(0, 0.3^2 I)"
+    zero = dsrl.NoiseConfig(base_sigma=0.0)  # the noise-free chunk, a control
+    np.testing.assert_array_equal(dsrl.sample_base_noise(keys[0], zero, H, A), np.zeros(A))
     assert dsrl.PAPER_ALOHA_NOISE.base_sigma == 0.3 and dsrl.PAPER_KINETIX_NOISE.base_sigma == 1.0
 
 

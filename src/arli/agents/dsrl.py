@@ -36,15 +36,16 @@ class NoiseConfig:
     base_sigma: float = 1.0
     """Std of the noise the base policy draws when it acts on its own (`base` mode: residual RL's
     base actions, plain evaluations): N(0, base_sigma^2 I). 1 is the flow's prior; a base that
-    runs best at a lower temperature (the Aloha policy, whose warm-up draws N(0, 0.3^2)) sets it."""
+    runs best at a lower temperature (the Aloha policy, whose warm-up draws N(0, 0.3^2)) sets it;
+    0 gives w = 0, the noise-free chunk (a control: `benchmarks/base_control.py`)."""
 
     def __post_init__(self) -> None:
         if self.kind not in ("repeated", "full"):
             raise ValueError(f"NoiseConfig: kind must be 'repeated' or 'full', got {self.kind!r}")
         if not self.warmup_sigma > 0:
             raise ValueError(f"NoiseConfig: warmup_sigma must be > 0, got {self.warmup_sigma}")
-        if not self.base_sigma > 0:
-            raise ValueError(f"NoiseConfig: base_sigma must be > 0, got {self.base_sigma}")
+        if not self.base_sigma >= 0:
+            raise ValueError(f"NoiseConfig: base_sigma must be >= 0 (0: w = 0, the noise-free chunk), got {self.base_sigma}")
         if self.warmup_clip is not None and not self.warmup_clip > 0:
             raise ValueError(
                 f"NoiseConfig: warmup_clip must be > 0 or None (no clip), got {self.warmup_clip}"

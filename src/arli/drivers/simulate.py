@@ -132,6 +132,7 @@ def run_cycle(
     auto_reset: bool = True,
     rtc_scale: jax.Array | float = 1.0,
     starting: bool | None = None,
+    w: jax.Array | None = None,
 ) -> tuple[Carry, Transition, jax.Array, dict[str, jax.Array]]:
     """One decision cycle for one environment -> (carry, transition, transition_valid, stats).
 
@@ -141,10 +142,13 @@ def run_cycle(
     `starting` states `carry.start` when it is known at trace time (True: a fresh episode; False: an
     episode past its first cycle): the program then holds one cycle plan, and without a prologue to
     play it steps no env for one (under `vmap` a dynamic `carry.start` steps it in every cycle).
+    `w` [w_dim], if given, is the decision's noise instead of `act_mode`'s (an oracle's search).
+    Stats: env steps, an episode's end and success, and the summed env `reward` of the cycle.
     """
     T = spec.timing
     H, d, L = T.H, T.d, T.cycle_length
     A = env.action_dim
+    w_given = w
     # where each action of this cycle comes from: arli.schedule's plans, as constants at trace time
     first, steady = schedule.cycle_plan(T, first=True), schedule.cycle_plan(T, first=False)
     n_pro = len(first.prologue) if starting is not False else 0
@@ -158,7 +162,7 @@ def run_cycle(
     def decide(obs_rl, cur_committed, cur_valid):
         """pi_rl chooses w from s_rl; the base policy denoises encode(s_{S_j}) from it."""
         s_rl = mdp.rl_state(spec, carry.obs_b, cur_committed[:d], obs_rl)  # intermediate actions [d, A]
-        w = mdp.choose_w(spec, agent, "base" if spec.residual else act_mode, s_rl, A, k_w)
+        w = mdp.choose_w(spec, agent, "base" if spec.residual else act_mode, s_rl, A, k_w) if w_given is None else w_given
         guidance = None
         if spec.rtc is not None:
             prefix = rtc.prefix_weights(H, d, T.e, spec.rtc.schedule, spec.rtc.end)
@@ -176,7 +180,8 @@ def run_cycle(
         alive = jnp.where(carry.start, alive, alive0)
     else:
         env_state, obs, alive = carry.env_state, carry.obs, alive0
-        pro = dict(done=jnp.zeros((1,), bool), success=jnp.zeros((1,), bool), stepped=jnp.zeros((1,), bool))
+        pro = dict(done=jnp.zeros((1,), bool), success=jnp.zeros((1,), bool), stepped=jnp.zeros((1,), bool),
+                   reward=jnp.zeros((1,), jnp.float32))
     # 2. decision
     s_rl, w, chunk = decide(obs, carry.committed, carry.committed_valid)
     decided = alive  # the decision is taken in a live episode
@@ -220,6 +225,7 @@ def run_cycle(
         env_steps=pro["stepped"].sum() + out["stepped"].sum(),
         episodes=episode_over,
         successes=pro["success"].any() | success,
+        reward=pro["reward"].sum() + out["reward"].sum(),
     )
 
     # 4. episode end: reset (training) or freeze (evaluation)
