@@ -152,7 +152,7 @@ def _finish(cell: dict) -> None:
 
 
 def _best(rec: dict) -> float | None:
-    return max((c["success"] for c in rec["cells"].values() if c["execution"] == "naive"), default=None)
+    return max((c["success"] for c in rec["cells"].values() if c["execution"] == "naive" and c["batches"]), default=None)
 
 
 if __name__ == "__main__":
