@@ -64,16 +64,23 @@ def sac_config(cfg: presets.FinetuneConfig) -> sac.SACConfig:
     return cfg.residual_sac if get_method(cfg.method).residual else cfg.sac
 
 
-def agent_config(cfg: presets.FinetuneConfig, env: Env, spec: RolloutSpec) -> sac.SACConfig:
-    """The SAC config of a run's agent: `sac_config`, with an image env's pixel layout filled in
-    (its images in s_rl, for pixel SAC's CNN)."""
-    conf = sac_config(cfg)
+def pixel_sac_config(conf: sac.SACConfig, env: Env, spec: RolloutSpec) -> sac.SACConfig:
+    """`conf` for pi_rl on `env` under `spec`: an image env's pixel layout filled in (the image shape
+    of its `view` and where each observation's image starts in s_rl, for pixel SAC's CNN), a vector
+    env's config unchanged. The simulated loop (`agent_config`) and the online runtime
+    (`arli.runtime.online`) both build their agents' configs here."""
     shape = view_image_shape(env)
     if shape is None:
         return conf
     if spec.rl_features is not None:
         raise ConfigError("rl_obs='varying' selects features of vector observations; use --rl-obs all with an image env")
     return dataclasses.replace(conf, image_shape=shape, image_offsets=spec.obs_offsets(seen_dim(env), env.action_dim))
+
+
+def agent_config(cfg: presets.FinetuneConfig, env: Env, spec: RolloutSpec) -> sac.SACConfig:
+    """The SAC config of a run's agent: `sac_config`, with an image env's pixel layout filled in
+    (`pixel_sac_config`)."""
+    return pixel_sac_config(sac_config(cfg), env, spec)
 
 
 def init_state(cfg: presets.FinetuneConfig, env: Env, spec: RolloutSpec, seed: jax.Array) -> TrainState:

@@ -92,7 +92,7 @@ class SACConfig:
     image_shape: tuple[int, int, int] | None = None
     """Pixel SAC: the shape `(H, W, C)` of each image the flat state holds (row-major, channels last,
     values in [0, 1]); None: an MLP on the flat state. Set with `image_offsets` by the training code
-    from the env's observation layout (`arli.loop.sac_config`)."""
+    from the env's observation layout (`arli.loop.pixel_sac_config`)."""
     image_offsets: tuple[int, ...] = ()
     """Pixel SAC: where each image starts in the flat state (the current and the intermediate
     state's frames); they are stacked along channels for one CNN, the rest is a vector."""

@@ -168,7 +168,7 @@ class Online:
     """Online RL at the wall clock: robot loop (actor) + SAC learner process; resumable from its directory."""
 
     config: tyro.conf.OmitSubcommandPrefixes[OnlinePreset] = online_.PRESETS["paper_real"]
-    """The run configuration: a preset (paper-real, kinetix-real, kinetix-real-cpu, debug-toy), then its overrides."""
+    """The run configuration: a preset (paper-real, kinetix-real, kinetix-real-cpu, aloha-real-cpu, debug-toy), then its overrides."""
     run_dir: str | None = None
     """Run directory (default runs/online/<env>_<method>)."""
     resume: bool = False

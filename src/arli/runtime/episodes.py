@@ -2,11 +2,15 @@
 (docs/design.md sections 3 and 7).
 
 On-disk format (`FORMAT = "arli-episode"`, `VERSION = 1`): `<run_dir>/episodes/<index:06d>.npz`, a
-NumPy `.npz` archive written atomically (temporary file + `os.replace`, so a reader never sees half a
-file and a killed writer leaves none). Index `k` is the k-th episode of the run, over every session.
+NumPy `.npz` archive, deflated (an image env's decision holds eight float32 images, ~400 kB, that
+deflate to a few percent of that; `numpy.load` reads stored and deflated archives alike), written
+atomically (temporary file + `os.replace`, so a reader never sees half a file and a killed writer
+leaves none). Index `k` is the k-th episode of the run, over every session.
 It holds, with `n` decisions (chunks) and `m` latent transitions:
 
-decision arrays (row i: the decision of chunk i, in order)
+decision arrays (row i: the decision of chunk i, in order; O is the size of the robot's
+observation, for an image env its `view`: the `image_shape` image in [0, 1], row-major, channels
+last, then the state, all float32 as the policies read them)
     `s_b`            [n, O]     s_{t-d}: the observation the backbone encoded
     `a_inter`        [n, d, A]  a_{t-d:t}: the intermediate actions committed while it ran
     `s_rl_obs`       [n, O]     s_{t-d_rl}: the freshest observation when pi_rl was called
@@ -29,7 +33,8 @@ transition arrays (row i: decision i to decision i + 1, the last one to the epis
 `truncated`, `finished` (False: the run stopped mid-episode), `label_source` (env | callback | key |
 timeout), `steps`, `duration_s` (steps at the control rate), `ended_at` (Unix time), `env_reward`,
 `rate_hz`, `timing` (H, e, d, d_rl, mode, first_chunk), `method`, `rl_state`, `noise`, `reward`,
-`gamma`, `env`, `rl_features` (observation indices in s_rl; null: all), `session` (index of the session's first episode), `deadline_misses` (the episode's
+`gamma`, `env`, `rl_features` (observation indices in s_rl; null: all), `image_shape` (the image
+at the start of each observation; null: a vector env), `session` (index of the session's first episode), `deadline_misses` (the episode's
 late chunks), `policy_decisions` (decisions pi_rl made, the rest used warm-up noise), `transitions` (m).
 
 Read with `numpy.load(path)` (no pickles) or `read`; `write` and `read` round-trip exactly.
@@ -100,7 +105,7 @@ def to_bytes(ep: Episode) -> bytes:
         raise ValueError(f"episode lacks {missing}; build it with arli.runtime.episodes.from_decisions")
     meta = {"format": FORMAT, "version": VERSION, **ep.meta}
     buf = io.BytesIO()
-    np.savez(buf, meta=np.array(json.dumps(meta, default=json_default)), **ep.arrays)
+    np.savez_compressed(buf, meta=np.array(json.dumps(meta, default=json_default)), **ep.arrays)
     return buf.getvalue()
 
 

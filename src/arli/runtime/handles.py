@@ -1,5 +1,6 @@
 """How the online actor talks to its learner (docs/design.md section 7): a local process over a pipe, or
-a Ray actor. Both handles have the same methods: `start(obs_dim, w_dim)`, `wait_ready(timeout_s)`
+a Ray actor. Both handles have the same methods: `start(obs_dim, w_dim, pixels)` (the sizes of s_rl
+and w, and for an image env where pi_rl's images sit in s_rl, `learner.pixel_layout`), `wait_ready(timeout_s)`
 (the learner's first publication, once it has opened its checkpoint, added the recorded episodes
 and compiled), `poll()` (the newest publication or None, never blocking the inference worker),
 `put_episode(name, data)`, `stop()` (the learner adds the last episodes, checkpoints and returns
@@ -58,15 +59,15 @@ class PipePublisher:
                 return
 
 
-def local_learner_main(cfg: L.LearnerConfig, run_dir: str, obs_dim: int, w_dim: int, conn, stop_event,
-                       parent_pid: int, jax_cache_dir: str | None) -> None:
+def local_learner_main(cfg: L.LearnerConfig, run_dir: str, obs_dim: int, w_dim: int, pixels: dict | None, conn,
+                       stop_event, parent_pid: int, jax_cache_dir: str | None) -> None:
     """Entry point of the local learner process: open its checkpoint, add new episodes, compile,
     send hello, train until `stop_event` (then add what was recorded and checkpoint)."""
     procs.exit_with_parent(parent_pid)
     L.yield_cpu(cfg)
     if jax_cache_dir:
         jax.config.update("jax_compilation_cache_dir", jax_cache_dir)
-    lr = L.Learner(cfg, run_dir, obs_dim, w_dim)
+    lr = L.Learner(cfg, run_dir, obs_dim, w_dim, pixels)
     lr.open()
     lr.ingest()
     lr.warm()
@@ -87,9 +88,9 @@ class LocalLearner:
         self._stopping = threading.Event()
         self.proc = self.conn = self.stop_event = None
 
-    def start(self, obs_dim: int, w_dim: int) -> None:
+    def start(self, obs_dim: int, w_dim: int, pixels: dict | None = None) -> None:
         """Spawn the learner and a supervisor thread that restarts it."""
-        self._dims = (obs_dim, w_dim)
+        self._dims = (obs_dim, w_dim, pixels)
         self._spawn()
         self._sup = threading.Thread(target=self._supervise, name="arli-learner-supervisor", daemon=True)
         self._sup.start()
@@ -184,14 +185,14 @@ class RayLearnerHandle:
         self._pending = self._have = None
         self._puts: list = []
 
-    def start(self, obs_dim: int, w_dim: int) -> None:
+    def start(self, obs_dim: int, w_dim: int, pixels: dict | None = None) -> None:
         import ray
 
         self._owns_ray = not ray.is_initialized()
         ray.init(address=None if self.address == "local" else self.address, ignore_reinit_error=True)
         remote = ray.remote(num_cpus=1, num_gpus=self.num_gpus, max_concurrency=4,
                             max_restarts=self.max_restarts)(L.RayLearner)
-        self.actor = remote.remote(self.cfg, str(self.run_dir), obs_dim, w_dim)
+        self.actor = remote.remote(self.cfg, str(self.run_dir), obs_dim, w_dim, pixels)
         self._run = self.actor.run.remote()
 
     def wait_ready(self, timeout_s: float) -> dict:

@@ -11,8 +11,14 @@ has not seen to the buffer (in index order), and trains in three phases:
 3. online: `utd` gradient steps per transition recorded since the online phase began, run in
    blocks of `block_steps` (one compiled program); pi_rl's parameters are published after each block.
 
+The learner trains on s_rl of the size the actor gives it, and for an image env with the pixel
+layout the actor derived from its env and delays (`pixel_layout`, from `arli.loop.pixel_sac_config`):
+pixel SAC's CNN reads the images where they sit in s_rl. Its replay rows hold those images as
+float32, which sizes `buffer_capacity` (`buffer_bytes`).
+
 The checkpoint (`<run_dir>/learner/checkpoint.msgpack`, atomic) holds the agent, the filled rows of
-the buffer, the key and the names of the episodes in the buffer. It is written when the online phase
+the buffer, the key and the names of the episodes in the buffer; its metadata the sizes of s_rl and
+w and the pixel layout, which shape the agent it restores into. It is written when the online phase
 begins, every `checkpoint_every_s` and when the learner stops. A learner killed at any moment
 (SIGKILL) restarts from it and adds the episodes recorded after it: no transition is lost or added
 twice. Transitions past `buffer_capacity` overwrite the oldest, as in any ring buffer.
@@ -61,7 +67,8 @@ class LearnerConfig:
     """Gradient steps on the warm-up data before pi_rl is published (real world: 24,000)."""
     buffer_capacity: int = 100_000
     """Replay capacity in latent transitions (older ones are overwritten beyond it); it takes
-    capacity x (2 dim(s_rl) + dim(w) + 3) x 4 bytes of memory, and the checkpoint its filled rows."""
+    capacity x (2 dim(s_rl) + dim(w) + 3) x 4 bytes of memory (`buffer_bytes`; an image env's s_rl
+    holds two 64x64x3 images as floats, ~200 kB a transition), and the checkpoint its filled rows."""
     block_steps: int = 20
     """Gradient steps per compiled call; parameters are published after each block."""
     checkpoint_every_s: float = 60.0
@@ -138,6 +145,39 @@ def blocks(n: int) -> list[tuple[int, int]]:
     return [(i, min(ADD_ROWS, n - i)) for i in range(0, n, ADD_ROWS)]
 
 
+def pixel_layout(conf: sac.SACConfig) -> dict | None:
+    """Where pixel SAC finds its images in s_rl, as JSON (`image_shape`, `image_offsets`); None for
+    an MLP on the flat state. What the actor hands its learner beside the sizes of s_rl and w."""
+    if not conf.pixels:
+        return None
+    return {"image_shape": [int(x) for x in conf.image_shape], "image_offsets": [int(x) for x in conf.image_offsets]}
+
+
+def with_pixels(conf: sac.SACConfig, pixels: dict | None) -> sac.SACConfig:
+    """`conf` with a `pixel_layout` filled in (None: `conf` as it is)."""
+    if pixels is None:
+        return conf
+    return dataclasses.replace(conf, image_shape=tuple(pixels["image_shape"]), image_offsets=tuple(pixels["image_offsets"]))
+
+
+def buffer_bytes(capacity: int, obs_dim: int, w_dim: int) -> int:
+    """Memory of a replay buffer of `capacity` latent transitions (float32 s_rl, w, r, mask, discount, s_rl')."""
+    return int(capacity) * (2 * int(obs_dim) + int(w_dim) + 3) * 4
+
+
+def check_buffer_fits(cfg: LearnerConfig, obs_dim: int, w_dim: int, memory: int | None = None) -> None:
+    """A ConfigError when the replay buffer would take more than half of this machine's memory
+    (`memory` bytes; default: the physical memory), which an image env's s_rl reaches quickly."""
+    if memory is None:
+        memory = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    need = buffer_bytes(cfg.buffer_capacity, obs_dim, w_dim)
+    if need > memory // 2:
+        rows = max(1, (memory // 2) // buffer_bytes(1, obs_dim, w_dim))
+        raise ConfigError(f"a replay buffer of {cfg.buffer_capacity} transitions with s_rl of size {obs_dim} takes "
+                          f"{need / 2**30:.1f} GiB, more than half of this machine's {memory / 2**30:.1f} GiB; lower "
+                          f"--learner.buffer-capacity (at most {rows} here)")
+
+
 def example_transition(obs_dim: int, w_dim: int) -> dict:
     """One zero transition of the latent MDP (the buffer's row layout)."""
     z = lambda *s: jnp.zeros(s, jnp.float32)
@@ -159,13 +199,13 @@ def with_actor_leaves(agent: sac.SACAgent, leaves: list[np.ndarray]) -> sac.SACA
 
 
 def checkpoint_template(cfg: LearnerConfig, meta: dict) -> dict:
-    """The pytree a learner checkpoint with this metadata restores into: the agent, the buffer's
-    filled rows (`buffer_rows`) and the key."""
+    """The pytree a learner checkpoint with this metadata restores into: the agent (its s_rl, w and
+    pixel layout), the buffer's filled rows (`buffer_rows`) and the key."""
     obs_dim, w_dim, rows = int(meta["obs_dim"]), int(meta["w_dim"]), int(meta.get("buffer_rows", 0))
     buffer = replay.create(example_transition(obs_dim, w_dim), max(rows, 1))
     buffer = buffer.replace(data=jax.tree_util.tree_map(lambda x: x[:rows], buffer.data))
-    return {"agent": sac.create(jax.random.PRNGKey(0), cfg.sac, obs_dim, w_dim), "buffer": buffer,
-            "rng": jax.random.PRNGKey(0)}
+    agent = sac.create(jax.random.PRNGKey(0), with_pixels(cfg.sac, meta.get("pixels")), obs_dim, w_dim)
+    return {"agent": agent, "buffer": buffer, "rng": jax.random.PRNGKey(0)}
 
 
 def load_agent(cfg: LearnerConfig, run_dir: str | Path) -> sac.SACAgent:
@@ -185,15 +225,18 @@ def params_digest(leaves: list[np.ndarray] | None) -> float | None:
 
 
 class Learner:
-    """The learner's state and its loop (module docstring)."""
+    """The learner's state and its loop (module docstring); `pixels` is the actor's `pixel_layout`
+    of s_rl (None: vector observations)."""
 
-    def __init__(self, cfg: LearnerConfig, run_dir: str | Path, obs_dim: int, w_dim: int):
+    def __init__(self, cfg: LearnerConfig, run_dir: str | Path, obs_dim: int, w_dim: int, pixels: dict | None = None):
         self.cfg, self.run_dir, self.obs_dim, self.w_dim = cfg, Path(run_dir), int(obs_dim), int(w_dim)
+        self.sac = with_pixels(cfg.sac, pixels)
         self.dir = self.run_dir / "learner"
         self.ckpt = self.dir / "checkpoint.msgpack"
         self.metrics_path = self.dir / "metrics.jsonl"
+        check_buffer_fits(cfg, self.obs_dim, self.w_dim)
         root = jax.random.PRNGKey(cfg.seed)
-        self.agent = sac.create(jax.random.fold_in(root, 0), cfg.sac, self.obs_dim, self.w_dim)
+        self.agent = sac.create(jax.random.fold_in(root, 0), self.sac, self.obs_dim, self.w_dim)
         self.buffer = replay.create(example_transition(self.obs_dim, self.w_dim), cfg.buffer_capacity)
         self.rng = jax.random.fold_in(root, 1)
         self.progress = Progress()
@@ -214,7 +257,7 @@ class Learner:
         data = jax.tree_util.tree_map(lambda x: x[:rows], self.buffer.data)
         tree = {"agent": self.agent, "buffer": self.buffer.replace(data=data), "rng": self.rng}
         meta = {"progress": dataclasses.asdict(self.progress), "buffer_rows": rows, "obs_dim": self.obs_dim,
-                "w_dim": self.w_dim, "session": self.session, "saved_at": time.time()}
+                "w_dim": self.w_dim, "pixels": pixel_layout(self.sac), "session": self.session, "saved_at": time.time()}
         checkpoint.save(self.ckpt, tree, meta, config=self.cfg)
         self._t_ckpt = time.monotonic()
 
@@ -228,6 +271,11 @@ class Learner:
                 f"{self.ckpt} holds pi_rl for s_rl of size {meta.get('obs_dim')} and w of size {meta.get('w_dim')}, this "
                 f"run has {self.obs_dim} and {self.w_dim}: resume with the delays (d) and method it was recorded with "
                 "(see timing.json beside it) or start a new run directory")
+        if meta.get("pixels") != pixel_layout(self.sac):
+            raise ConfigError(
+                f"{self.ckpt} holds pi_rl reading images at {meta.get('pixels')} of s_rl, this run at "
+                f"{pixel_layout(self.sac)}: resume on the env and with the delays it was recorded with, or start a "
+                "new run directory")
         rows = int(meta.get("buffer_rows", 0))
         full = self._tree()
         trimmed = {**full, "buffer": self.buffer.replace(data=jax.tree_util.tree_map(lambda x: x[:rows], self.buffer.data))}
@@ -366,9 +414,9 @@ class RayLearner:
     """The learner as a Ray actor (made remote by `arli.runtime.online`): `run` trains in one thread
     while `latest`, `put_episode` and `stop` are served in others (max_concurrency >= 3)."""
 
-    def __init__(self, cfg: LearnerConfig, run_dir: str, obs_dim: int, w_dim: int):
+    def __init__(self, cfg: LearnerConfig, run_dir: str, obs_dim: int, w_dim: int, pixels: dict | None = None):
         yield_cpu(cfg)
-        self.learner = Learner(cfg, run_dir, obs_dim, w_dim)
+        self.learner = Learner(cfg, run_dir, obs_dim, w_dim, pixels)
         self.learner.open()
         self.learner.ingest()
         self.learner.warm()

@@ -7,6 +7,11 @@ learner's newest publication (`OnlineActor.before_decision`, a hook of the runti
 set of parameters, recorded as the decision's `param_version`. Every episode is written atomically
 to `<run_dir>/episodes/` (`arli.runtime.episodes`) by a writer thread, off the control loop.
 
+On an image env (`aloha/transfer_cube`) the robot observes the env's `view` (its camera image, then
+the joint state) and pi_rl is pixel SAC, configured from the env and the delays by the simulated
+loop's own function (`arli.loop.pixel_sac_config`): the actor builds its pi_rl with it, hands the
+pixel layout to the learner beside the sizes of s_rl and w, and the learner's checkpoint records it.
+
 The learner (`arli.runtime.learner`) runs in its own process (`arli.runtime.handles`): by default a
 local one (multiprocessing, spawn context; publications come back on a pipe, the run directory is
 shared), restarted from its checkpoint if it dies; with `ray_address` a Ray actor (it may run on
@@ -36,10 +41,11 @@ from typing import Any, Callable, Literal
 import jax
 import jax.numpy as jnp
 
-from arli import checkpoint
+from arli import checkpoint, loop, presets
 from arli.agents import dsrl, sac
 from arli.agents.dsrl import NoiseConfig
 from arli.config import ConfigError, Timing
+from arli.envs.base import Env, view_image_shape
 from arli.methods import get_method
 from arli import mdp
 from arli.policies.rtc import RTCConfig
@@ -163,6 +169,21 @@ PRESETS: dict[str, OnlineConfig] = {
                                      rtc=RTCConfig("exp", 5.0), split_cores=True,
                                      learner=L.LearnerConfig(sac=dataclasses.replace(dsrl.PAPER_REAL_SAC, num_critics=2, utd=4),
                                                              warmup_transitions=600, offline_steps=2400)),
+    # AlohaTransferCube (pixel SAC on the 64x64 top image and the joint state) sized for a 2-core
+    # CPU: the simulator's cpu_aloha networks (3 x 128, a CNN of 4 x 16 filters whose first two
+    # convolutions have stride 2, 2 critics, batch 128, b_w 2), noise (repeated, warm-up N(0, 0.3)),
+    # RTC beta 1 and timing (H 50 from the shipped policy, e 25, d 20 / d_rl 10 given). UTD 1, not 2:
+    # a gradient step takes ~0.5 s on a core shared with another job, and at 50 Hz and e 25 the
+    # robot records 2 transitions/s; 400 warm-up transitions, then 400 offline steps. Blocks of 4
+    # steps: a pixel block is unrolled (`sac.PIXEL_UNROLL`), and 4 compile in ~40 s there, the
+    # default 20 in ~140 s. Each replay row holds four images as floats (s_rl and s_rl', ~200 kB):
+    # 4,000 rows take 0.8 GB, and the checkpoint, written every 5 minutes, its filled rows. The
+    # actor and the robot's renderer on one core, the learner on the other.
+    "aloha_real_cpu": OnlineConfig(env="aloha/transfer_cube", e=25, d=20, d_rl=10, noise=dsrl.PAPER_ALOHA_NOISE,
+                                   rtc=RTCConfig("exp", 1.0), split_cores=True,
+                                   learner=L.LearnerConfig(sac=dataclasses.replace(presets.PRESETS["cpu_aloha"].sac, utd=1),
+                                                           warmup_transitions=400, offline_steps=400, buffer_capacity=4_000,
+                                                           block_steps=4, checkpoint_every_s=300.0)),
     # Seconds on the toy task: tiny nets, 16 warm-up transitions, 20 offline steps.
     "debug_toy": OnlineConfig(env="toy", e=4, d=4, d_rl=1, duration_s=6.0, rtc=RTCConfig("exp", 5.0),
                               learner=L.LearnerConfig(sac=_DEBUG_SAC, warmup_transitions=16, offline_steps=20,
@@ -175,6 +196,8 @@ PRESET_DOCS = {
     "paper_real": "the paper's real-world table (H 50 / e 20, 1,200 warm-up transitions clipped to 0.5, 24k offline steps)",
     "kinetix_real": "the real-world learner recipe on the simulated Kinetix swimmer with a 40 ms emulated backbone (d = 4 at 50 Hz)",
     "kinetix_real_cpu": "kinetix_real for a 2-core CPU: 2 critics, UTD 4, 600 warm-up transitions, 2,400 offline steps, split cores",
+    "aloha_real_cpu": "pixel SAC on the simulated AlohaTransferCube for a 2-core CPU: cpu_aloha's networks and timing "
+                      "(H 50 / e 25, d 20 / d_rl 10), UTD 1, 400 warm-up transitions, 400 offline steps, split cores",
     "debug_toy": "seconds on the toy task (tiny nets, 16 warm-up transitions, 20 offline steps)",
 }
 """One line per preset (the CLI's subcommand help)."""
@@ -192,6 +215,13 @@ def online_spec(cfg: OnlineConfig, H: int, rl_features: tuple[int, ...] | None =
     return mdp.method_spec(cfg.method, Timing.placeholder(H, cfg.e, get_method(cfg.method).mode), rtc=cfg.rtc,
                            noise=cfg.noise, reward=cfg.reward, gamma=cfg.gamma, b_w=cfg.learner.sac.b_w,
                            rl_features=rl_features)
+
+
+def pi_rl_config(cfg: OnlineConfig, env: Env | None, spec: mdp.RolloutSpec) -> sac.SACConfig:
+    """pi_rl's SAC config under `spec` on a robot that runs `env` (None: a robot of its own, whose
+    observations are vectors): the learner's, with an image env's pixel layout filled in as the
+    simulated loop fills it (`arli.loop.pixel_sac_config`)."""
+    return cfg.learner.sac if env is None else loop.pixel_sac_config(cfg.learner.sac, env, spec)
 
 
 def rl_features(cfg: OnlineConfig) -> tuple[int, ...] | None:
@@ -393,6 +423,8 @@ def run_online(cfg: OnlineConfig, run_dir: str | Path, resume: bool = False,
         backbone_latency_ms=cfg.backbone_latency_ms, seed=seed))
     m = backend.metadata
     spec = online_spec(cfg, m.H, rl_features(cfg))
+    env = getattr(inner, "env", None)  # a simulated robot's env, whose observations it gives
+    pi_rl_config(cfg, env, spec)  # refuses what pixel SAC cannot read before anything starts
     d, d_rl = cfg.d, cfg.d_rl
     if timing_path.exists():
         rec = json.loads(timing_path.read_text())
@@ -417,7 +449,7 @@ def run_online(cfg: OnlineConfig, run_dir: str | Path, resume: bool = False,
     held: dict[str, Any] = {}
     session = {"first_index": first_index, "seed": seed, "started_at": time.time()}
     meta = {"method": cfg.method, "rl_state": spec.rl_state, "rl_features": spec.rl_features,
-            "noise": dataclasses.asdict(cfg.noise),
+            "image_shape": None if env is None else view_image_shape(env), "noise": dataclasses.asdict(cfg.noise),
             "reward": cfg.reward, "gamma": cfg.gamma, "env": cfg.env, "session": first_index}
 
     def start(rt: realtime.Runtime) -> sac.SACAgent:
@@ -427,10 +459,13 @@ def run_online(cfg: OnlineConfig, run_dir: str | Path, resume: bool = False,
             checkpoint.write_json(timing_path, {"H": T.H, "e": T.e, "d": T.d, "d_rl": T.d_rl, "mode": T.mode,
                                                 "rate_hz": cfg.rate_hz, "measured": cfg.d is None})
         obs_dim, w_dim = engine.spec.rl_state_dim(inner.obs_dim, engine.A), engine.w_dim
-        handle.start(obs_dim, w_dim)
+        acting = pi_rl_config(cfg, env, engine.spec)
+        if not cfg.ray_address:  # the learner's buffer lives on this machine
+            L.check_buffer_fits(cfg.learner, obs_dim, w_dim)
+        handle.start(obs_dim, w_dim, L.pixel_layout(acting))
         held["handle_started"] = True
         hello = handle.wait_ready(cfg.startup_timeout_s)
-        template = sac.create(jax.random.PRNGKey(0), cfg.learner.sac, obs_dim, w_dim)
+        template = sac.create(jax.random.PRNGKey(0), acting, obs_dim, w_dim)
         engine.set_policy(template, "policy")  # compile pi_rl before the first episode
         engine.choose_w(jnp.zeros(obs_dim, jnp.float32), jax.random.PRNGKey(0))
         engine.set_policy(None, "warmup")
@@ -444,7 +479,8 @@ def run_online(cfg: OnlineConfig, run_dir: str | Path, resume: bool = False,
     report: dict = {}
     progress: dict = {}
     try:
-        report, _ = realtime.run(robot, backend, spec, rcfg, act_mode="warmup", hooks=actor.hooks(), acting=cfg.learner.sac)
+        report, _ = realtime.run(robot, backend, spec, rcfg, act_mode="warmup", hooks=actor.hooks(),
+                                 acting=lambda s: pi_rl_config(cfg, env, s))
     finally:
         try:
             writer.close()

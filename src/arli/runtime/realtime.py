@@ -558,14 +558,16 @@ def _warm(engine: Engine, obs: np.ndarray) -> None:
 
 def run(robot: Robot, backend: BasePolicy, spec: mdp.RolloutSpec, config: RealtimeConfig = RealtimeConfig(),
         agent: sac.SACAgent | None = None, act_mode: mdp.ActMode = "base", hooks: Hooks = Hooks(),
-        acting: sac.SACConfig | None = None) -> tuple[dict, Runtime]:
+        acting: sac.SACConfig | Callable[[mdp.RolloutSpec], sac.SACConfig] | None = None) -> tuple[dict, Runtime]:
     """Warm up, measure d and d_rl (unless given), then run at the wall clock for
     `config.duration_s`; returns the report (the calibration's ticks consumed and latencies under
     "calibration") and the runtime (played ticks, decisions, episodes with their transitions).
     `hooks` are what a session adds (`Hooks`; `on_start` runs once the runtime with the delays used
     exists, before the first episode starts). `acting` is the SAC config of a pi_rl that acts later
-    (an online actor's, whose learner publishes it): without an `agent`, the calibration then times
-    a network of that architecture sampling its noise, not the `act_mode` it starts with."""
+    (an online actor's, whose learner publishes it), or its function of the spec (an image env's
+    pixel layout depends on the delays, `arli.loop.pixel_sac_config`): without an `agent`, the
+    calibration then times a network of that architecture sampling its noise, not the `act_mode` it
+    starts with."""
     if spec.residual:
         raise ConfigError("the wall-clock runtime runs noise-space methods (DSRL/ARLI): residual RL edits every "
                           "tick, which its control loop does not call pi_rl for; run residual RL on a step clock")
@@ -577,7 +579,8 @@ def run(robot: Robot, backend: BasePolicy, spec: mdp.RolloutSpec, config: Realti
         probe_agent, probe_mode = agent, act_mode
         if agent is None and acting is not None:  # time the network that will act
             m = backend.metadata
-            probe_agent = sac.create(jax.random.PRNGKey(0), acting, probe_spec.rl_state_dim(int(np.size(obs0)), m.action_dim),
+            conf = acting(probe_spec) if callable(acting) else acting
+            probe_agent = sac.create(jax.random.PRNGKey(0), conf, probe_spec.rl_state_dim(int(np.size(obs0)), m.action_dim),
                                      probe_spec.w_dim(m.action_dim, m.noise_shape[-1]))
             probe_mode = "policy"
         probe = Engine(probe_spec, backend, probe_agent, probe_mode)

@@ -7,7 +7,12 @@ episode ends and success come from the robot (a simulator's env, or on hardware 
 `SimulatedRobot` runs any registered arli environment in real time: a thread steps the env at the
 control rate with the most recent command, half a period after the control loop's tick (so a
 command sent at tick k is applied at step k), and keeps stepping if no new command came (counted
-as `stale_steps`; a command overwritten before it was applied counts as `dropped_commands`).
+as `stale_steps`; a command overwritten before it was applied counts as `dropped_commands`). An
+image env's robot observes what its policies read, the env's `view` (its camera image in [0, 1],
+then the state, `arli.envs.base`), drawn at every step as a camera would be. A host env (MuJoCo)
+is called on one thread of its own: its state lives in one MjData, which the stepping thread and
+`reset` (on the control loop's) would otherwise change at once, and a GL context (MuJoCo's EGL or
+OSMesa) is current on one thread only.
 """
 
 from __future__ import annotations
@@ -15,13 +20,13 @@ from __future__ import annotations
 import dataclasses
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from typing import Protocol, runtime_checkable
 
 import jax
 import numpy as np
 
-from arli.envs.base import Env
-from arli.envs.base import env_programs
+from arli.envs.base import Env, env_programs, is_host, seen_dim, view_image_shape
 
 
 @dataclasses.dataclass(frozen=True)
@@ -29,7 +34,7 @@ class Observation:
     """The robot's latest state."""
 
     obs: np.ndarray
-    """The observation `s_step` `[obs_dim]`."""
+    """The observation `s_step` `[obs_dim]` (float32; an image env's `view`)."""
     step: int
     """Env steps of this episode so far (the observation is the state after them)."""
     done: bool
@@ -166,9 +171,14 @@ class SimulatedRobot(ClockedRobot):
     """An arli env stepped in real time by a background thread (module docstring)."""
 
     def __init__(self, env: Env, seed: int = 0):
-        super().__init__(env.obs_dim, env.action_dim)
+        super().__init__(seen_dim(env), env.action_dim)
         self.env = env
-        self._step_fn, self._reset_fn, self._hold_fn = env_programs(env)
+        self.image_shape = view_image_shape(env)
+        """The image at the start of each observation (None: a vector env)."""
+        own = is_host(env) or hasattr(env, "view")
+        self._env_thread = ThreadPoolExecutor(1, thread_name_prefix="arli-env") if own else None
+        self._step_fn, self._reset_fn, self._hold_fn = (self._on_env_thread(f) for f in env_programs(env))
+        self._view = self._on_env_thread(env.view) if hasattr(env, "view") else None
         self._rng = jax.random.PRNGKey(seed)
         self._episodes = 0
         self.reset()
@@ -179,6 +189,16 @@ class SimulatedRobot(ClockedRobot):
         a = np.asarray(self._hold_fn(self._state), np.float32)
         s1 = self._step_fn(self._state, a, self._key(0))[0]
         jax.block_until_ready((self._step_fn(s1, a, self._key(1)), self._hold_fn(s1)))
+
+    def _on_env_thread(self, fn):
+        """`fn`, called on the env's own thread (a host env's) or as it is."""
+        if self._env_thread is None:
+            return fn
+        return lambda *args: self._env_thread.submit(fn, *args).result()
+
+    def _seen(self, obs) -> np.ndarray:
+        """The observation the runtime gets: the env's, or an image env's `view` of it."""
+        return np.asarray(obs if self._view is None else self._view(obs), np.float32)
 
     def _key(self, step: int) -> jax.Array:
         """Step `step`'s env key (-1: the reset's) within the current episode."""
@@ -191,7 +211,7 @@ class SimulatedRobot(ClockedRobot):
             self._episode_key = jax.random.fold_in(self._rng, self._episodes)
             self._state, obs = self._reset_fn(self._key(-1))
             self._hold = np.asarray(self._hold_fn(self._state), np.float32)
-            self._obs = Observation(np.asarray(obs, np.float32), 0, False, False, False, 0.0)
+            self._obs = Observation(self._seen(obs), 0, False, False, False, 0.0)
             self._command, self._fresh = None, False
             return self._obs
 
@@ -204,7 +224,7 @@ class SimulatedRobot(ClockedRobot):
             state, step = self._state, o.step
         t0 = time.perf_counter()
         state, obs, r, done, info = self._step_fn(state, a, self._key(step))
-        obs = np.asarray(obs, np.float32)
+        obs = self._seen(obs)
         self.step_ms.append((time.perf_counter() - t0) * 1000.0)
         with self._lock:
             if self._obs.step != step:  # reset while stepping: drop the result
@@ -213,6 +233,15 @@ class SimulatedRobot(ClockedRobot):
             self._hold = np.asarray(self._hold_fn(state), np.float32)
             self._obs = Observation(obs, step + 1, bool(done), bool(info["success"]), bool(info["truncated"]), o.reward + float(r))
             self.steps_total += 1
+
+    def stop(self) -> None:
+        """Stop stepping; an image env's renderer is freed on the thread that drew with it."""
+        super().stop()
+        self._free_renderer()
+
+    def _free_renderer(self) -> None:
+        if self._view is not None and hasattr(self.env, "close"):
+            self._on_env_thread(self.env.close)()
 
 
 class LockstepRobot(SimulatedRobot):
@@ -225,7 +254,8 @@ class LockstepRobot(SimulatedRobot):
         """Nothing to start: steps happen in `act`."""
 
     def stop(self) -> None:
-        """Nothing to stop."""
+        """Nothing to stop (an image env's renderer is freed)."""
+        self._free_renderer()
 
     def act(self, action: np.ndarray) -> None:
         """Apply the command: one env step now."""
