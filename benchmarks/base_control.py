@@ -11,7 +11,10 @@ iteration 0) and the preset's episode count, RTC as the method has it:
 - `start`: the warm-up noise (the run's own `base_success`; it reproduces the committed figure);
 - `untrained_mean`: an untrained pi_rl's mean (the seed's initial actor, deterministic);
 - `zero`: w = 0, the noise-free chunk.
-The gains of the finetuning summary named by `--summary` are restated against each control.
+The gains of the finetuning summary named by `--summary` are restated against each control (its
+tasks named as the benchmark names them: `l/mjc_swimmer` for `kinetix/l/mjc_swimmer`). A task whose
+controls `--out` already holds for these methods, preset, seeds and episodes is not measured again,
+so a second call restates the gains of another summary, and an interrupted call resumes.
 """
 
 from __future__ import annotations
@@ -63,6 +66,12 @@ def _stat(v: np.ndarray) -> dict:
     return {"per_seed": v.tolist(), "mean": float(v.mean()), "stderr": float(v.std(ddof=1) / np.sqrt(len(v))) if len(v) > 1 else 0.0}
 
 
+def summary_task(summary: dict | None, task: str) -> str | None:
+    """The key of `task` in a finetuning summary (`kinetix/<level>` is filed as `<level>`), or None."""
+    tasks = (summary or {}).get("tasks", {})
+    return next((t for t in (task, task.removeprefix("kinetix/")) if t in tasks), None)
+
+
 def restate(summary: dict, task: str, control: dict) -> dict:
     """Each method's final success and its gain over every control (per-seed paired mean)."""
     methods = summary["tasks"][task]["methods"]
@@ -92,13 +101,21 @@ def main() -> None:
     out = {"benchmark": "base_control", "command": "python " + " ".join(sys.argv), "machine": checkpoint.machine(),
            "preset": args.preset, "seeds": list(base_cfg.seeds), "episodes_per_seed": episodes,
            "timing": dataclasses.asdict(base_cfg.timing), "tasks": {}}
-    t0 = time.time()
+    previous = json.loads(Path(args.out).read_text()) if Path(args.out).exists() else {}
+    same = all(previous.get(k) == out[k] for k in ("preset", "seeds", "episodes_per_seed", "timing"))
     for task in args.tasks:
-        cfg = dataclasses.replace(base_cfg, env=task)
-        c = controls(cfg, args.methods, episodes)
-        out["tasks"][task] = {"controls": c, **({"gains": restate(summary, task, c), "summary": args.summary}
-                                                if summary and task in summary.get("tasks", {}) else {})}
-        out["wall_s"] = time.time() - t0
+        kept = previous.get("tasks", {}).get(task, {}).get("controls", {}) if same else {}
+        t1 = time.time()
+        if all(m in kept for m in args.methods):
+            c, wall = {m: kept[m] for m in args.methods}, previous["tasks"][task].get("wall_s")
+            print(f"{task}: controls from {args.out}", flush=True)
+        else:
+            c = controls(dataclasses.replace(base_cfg, env=task), args.methods, episodes)
+            wall = time.time() - t1
+        key = summary_task(summary, task)
+        out["tasks"][task] = {"controls": c, "wall_s": wall, **({"gains": restate(summary, key, c),
+                                                                  "summary": args.summary} if key else {})}
+        out["wall_s"] = sum(r["wall_s"] or 0.0 for r in out["tasks"].values())
         checkpoint.write_json(Path(args.out), out)
     print(json.dumps({t: r.get("gains") for t, r in out["tasks"].items()}, indent=1))
     print(f"wrote {args.out}")

@@ -132,6 +132,29 @@ def _plot_tasks(summary: dict, out: Path) -> None:
         compare.plot(view, out / f"{task.replace('/', '_')}.png", f"{task} ({summary['preset']})")
 
 
+def override(cfg, items: list[str]):
+    """`cfg` with each `FIELD=VALUE` of `items` set (`noise.warmup_clip=0.5` reaches into a nested
+    config; VALUE is parsed as JSON where it parses, a list becoming a tuple, else kept as a string)."""
+    for item in items:
+        path, sep, raw = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--set takes FIELD=VALUE, got {item!r}")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        value = tuple(value) if isinstance(value, list) else value
+
+        def put(obj, names):
+            if not dataclasses.is_dataclass(obj) or not any(f.name == names[0] for f in dataclasses.fields(obj)):
+                raise SystemExit(f"--set {item}: {type(obj).__name__} has no field {names[0]!r}")
+            inner = value if len(names) == 1 else put(getattr(obj, names[0]), names[1:])
+            return dataclasses.replace(obj, **{names[0]: inner})
+
+        cfg = put(cfg, path.split("."))
+    return cfg
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", default="cpu_kinetix")
@@ -149,6 +172,9 @@ def main() -> None:
     p.add_argument("--base-policy", default=None, help="a base policy file instead of the task's shipped one")
     p.add_argument("--warmup-transitions", type=int, default=None, help="override the preset's warm-up transitions")
     p.add_argument("--eval-episodes", type=int, default=None, help="override the preset's evaluation episodes")
+    p.add_argument("--set", nargs="+", default=[], metavar="FIELD=VALUE",
+                   help="override config fields, nested with dots (a JSON value, else a string): "
+                        "reward=sum env_dense_reward=true rl_obs=all noise.warmup_clip=0.5 sac.actor_lr=3e-4")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--ray-address", default=None)
     p.add_argument("--batch-methods", action=argparse.BooleanOptionalAction, default=None,
@@ -197,6 +223,7 @@ def main() -> None:
         if value is not None:
             cfg = dataclasses.replace(cfg, sac=dataclasses.replace(cfg.sac, **{field: value}),
                                       residual_sac=dataclasses.replace(cfg.residual_sac, **{field: value}))
+    cfg = override(cfg, args.set)
     t0 = time.time()
     summary = {"benchmark": "kinetix", "preset": args.preset, "command": "python " + " ".join(sys.argv),
                "machine": checkpoint.machine(), "seeds": list(cfg.seeds), "env_steps": cfg.env_steps,

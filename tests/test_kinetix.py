@@ -436,6 +436,28 @@ def test_finetuning_env_takes_the_action_noise():
     assert not np.array_equal(np.asarray(o1), np.asarray(o2)) and not np.array_equal(np.asarray(o1), np.asarray(o0))
 
 
+def test_finetuning_env_takes_the_dense_reward():
+    """`env_dense_reward` reaches the level (its distance shaping on the reward, the same physics),
+    and is refused where there is no shaping to add."""
+    from arli import presets, train
+    from arli.config import ConfigError
+    from arli.envs import registry
+
+    cfg = dataclasses.replace(presets.get_preset("cpu_kinetix"), env_dense_reward=True, reward="sum")
+    env = train.setup(cfg)[0]
+    plain = registry.make_env(cfg.env, cfg.env_action_noise)
+    assert env.config.dense_reward and not plain.config.dense_reward
+    s, _ = env.reset(jax.random.PRNGKey(0))
+    a = jnp.full(env.action_dim, 0.5)
+    s1, o1, r1 = env.step(s, a, jax.random.PRNGKey(1))[:3]
+    _, o2, r2 = env.step(s1, a, jax.random.PRNGKey(1))[:3]
+    _, p2, q2 = plain.step(s1, a, jax.random.PRNGKey(1))[:3]
+    np.testing.assert_array_equal(np.asarray(o2), np.asarray(p2))
+    assert float(q2) == 0.0 and float(r2) != 0.0
+    with pytest.raises(ConfigError, match="Kinetix levels"):
+        registry.make_env("toy", dense_reward=True)
+
+
 @pytest.mark.parametrize("level", ["l/mjc_swimmer", "l/mjc_walker", "l/car_launch"])
 def test_shipped_base_policies_match_their_levels(level):
     from arli import presets, train

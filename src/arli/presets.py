@@ -23,6 +23,9 @@ class FinetuneConfig:
     """Std of Gaussian noise a Kinetix level adds to every executed action, in training and in
     evaluation (RTC's Kinetix benchmark: 0.1). 0: the level's deterministic physics, so that one
     start state and pi_rl's mean noise make an evaluation one trajectory per seed."""
+    env_dense_reward: bool = False
+    """Add a Kinetix level's dense distance shaping to the env reward (the term its PPO expert
+    trains on); pi_rl sees it with `reward="sum"`. Success is the sparse goal either way."""
     method: str = "arli"
     """sync | dsrl | dsrl_rtc | arli_actions | arli_state | arli | arli_rtc."""
     base_policy: str | None = None

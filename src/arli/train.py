@@ -88,7 +88,7 @@ def setup_batch(cfgs) -> tuple[Env, RolloutSpec, flow.FlowPolicy, jax.Array, jax
     rest = {json.dumps(dataclasses.asdict(dataclasses.replace(c, method="*")), sort_keys=True, default=str) for c in cfgs}
     if len(rest) > 1:
         raise ConfigError("configs batched into one program must differ only in `method`; run them separately")
-    env = registry.make_env(cfgs[0].env, cfgs[0].env_action_noise)
+    env = registry.make_env(cfgs[0].env, cfgs[0].env_action_noise, cfgs[0].env_dense_reward)
     policy, meta = load_base_policy(cfgs[0], env)
     specs = [rollout_spec(c, meta) for c in cfgs]
     plain = {dataclasses.replace(s, rtc=None) for s in specs}

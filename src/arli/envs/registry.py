@@ -9,18 +9,21 @@ from arli.config import ConfigError
 from arli.envs.base import Env
 
 
-def make_env(name: str, action_noise: float = 0.0) -> Env:
+def make_env(name: str, action_noise: float = 0.0, dense_reward: bool = False) -> Env:
     """`toy`, `kinetix/<level name or level JSON path>` or `aloha/transfer_cube` (MuJoCo, the
     `aloha` extra; host-side, driven by the runtime's engine); `host/<name>` runs a pure-JAX one
     on the host engine too (`arli.envs.base.HostEnv`). `action_noise` is the std of Gaussian noise
-    a Kinetix level adds to every action (the RTC benchmark's 0.1)."""
+    a Kinetix level adds to every action (the RTC benchmark's 0.1); `dense_reward` adds a Kinetix
+    level's distance shaping to its reward (success stays the sparse goal)."""
     if name.startswith("host/"):
         from arli.envs.base import HostEnv, is_host
 
-        inner = make_env(name.removeprefix("host/"), action_noise)
+        inner = make_env(name.removeprefix("host/"), action_noise, dense_reward)
         return inner if is_host(inner) else HostEnv(inner)
     if action_noise and not name.startswith("kinetix/"):
         raise ConfigError(f"env_action_noise applies to Kinetix levels, not to {name!r}; leave it at 0")
+    if dense_reward and not name.startswith("kinetix/"):
+        raise ConfigError(f"env_dense_reward applies to Kinetix levels, not to {name!r}; leave it off")
     if name == "toy":
         from arli.envs.toy import ToyEnv
 
@@ -28,7 +31,8 @@ def make_env(name: str, action_noise: float = 0.0) -> Env:
     if name.startswith("kinetix/"):
         from arli.envs.kinetix import KinetixConfig, make_kinetix
 
-        return make_kinetix(KinetixConfig(level=name.removeprefix("kinetix/"), action_noise=action_noise))
+        return make_kinetix(KinetixConfig(level=name.removeprefix("kinetix/"), action_noise=action_noise,
+                                         dense_reward=dense_reward))
     if name == "aloha/transfer_cube":
         try:
             from arli.envs.aloha import AlohaConfig, make_aloha

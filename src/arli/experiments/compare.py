@@ -27,7 +27,7 @@ def base_success_by_delay(cfg: presets.FinetuneConfig, delays, num_episodes: int
     under the config's env action noise, noise parametrisation and first-chunk rule. `act_mode`
     "warmup" (default) draws the noise as a finetuning run's warm-up does (`loop.start_mode`, the
     conditions finetuning starts from); "base" draws plain N(0, I)."""
-    env = registry.make_env(cfg.env, cfg.env_action_noise)
+    env = registry.make_env(cfg.env, cfg.env_action_noise, cfg.env_dense_reward)
     policy, _ = train.load_base_policy(cfg, env)
     out: dict[str, dict[str, float]] = {}
     for d in delays:
