@@ -92,4 +92,4 @@ def test_arli_robot_refuses_a_bad_server_address(capsys):
         cli.main(["robot", "--env", "toy", "--server", "nowhere"])
     assert exit_.value.code == 2
     err = capsys.readouterr().err
-    assert "--server must be host:port, got 'nowhere'" in err, err  # refused while parsing, with what to pass
+    assert "must be host:port, got 'nowhere'" in err, err  # refused while parsing, with what to pass

@@ -23,8 +23,8 @@ from arli.policies import flow, rtc
 from arli.policies.protocol import check_guidance, check_noise, check_obs
 from arli.policies.rtc import RTCConfig
 from arli.runtime import realtime as R
-from arli.runtime import wire
-from arli.runtime.client import ConnectionLost, PolicyClient, RemoteBackend, ServerError
+from arli.policies import wire
+from arli.policies.remote import ConnectionLost, PolicyClient, RemoteBackend, ServerError
 from arli.runtime.robot import Observation, Robot, SimulatedRobot
 from arli.runtime.server import PolicyServer, ServerConfig, check_port_free
 from conftest import TraceEnv, tiny_backend

@@ -161,7 +161,7 @@ def test_a_server_that_goes_away_leaves_the_robot_holding(backend):
     trying to reconnect instead of dying or hanging)."""
     import threading
 
-    from arli.runtime.client import PolicyClient, RemoteBackend
+    from arli.policies.remote import PolicyClient, RemoteBackend
     from arli.runtime.server import PolicyServer, ServerConfig
 
     backend.warmup(5.0)

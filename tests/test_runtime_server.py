@@ -13,8 +13,8 @@ import pytest
 import websockets.sync.client as ws_client
 
 from arli.policies import rtc
-from arli.runtime import wire
-from arli.runtime.client import PolicyClient, RemoteBackend, ServerError
+from arli.policies import wire
+from arli.policies.remote import PolicyClient, RemoteBackend, ServerError
 from arli.policies.protocol import PolicyMetadata, SlowBackend
 from arli.runtime.server import PolicyServer, ServerConfig
 from conftest import tiny_backend

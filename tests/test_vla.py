@@ -172,7 +172,7 @@ def test_arli_serve_lerobot_in_its_own_process_speaks_the_openpi_wire_format(ckp
     client makes split calls with noise (equal to `infer`) and gets an error reply for a bad request."""
     import websockets.sync.client as ws_client
 
-    from arli.runtime.client import PolicyClient, ServerError
+    from arli.policies.remote import PolicyClient, ServerError
     from test_runtime_server import openpi_array, openpi_unpack
 
     port = _free_port()

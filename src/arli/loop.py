@@ -37,7 +37,7 @@ from arli.envs.base import Env, is_host, seen_dim, view_image_shape
 from arli.methods import get_method
 from arli.mdp import ActMode, RolloutSpec, Transition
 from arli.policies import flow
-from arli.policies.protocol import FlowBackend
+from arli.policies.protocol import BasePolicy, FlowBackend
 
 
 @struct.dataclass
@@ -178,7 +178,7 @@ def jitted_programs(env: Env, spec: RolloutSpec, num_updates: int, eval_episodes
     return warm_j, train_j, eval_j
 
 
-def block_programs(env: Env, spec: RolloutSpec, policy: flow.FlowPolicy, num_envs: int, num_updates: int,
+def block_programs(env: Env, spec: RolloutSpec, policy: flow.FlowPolicy | BasePolicy, num_envs: int, num_updates: int,
                    eval_episodes: int, seeds: jax.Array, rtc_scale: jax.Array):
     """The loop's (warm-up, training, evaluation) programs: jitted (`jitted_programs`), or for a host env
     the same three run by the host engine's step clocks (`HostPrograms`)."""
@@ -187,7 +187,7 @@ def block_programs(env: Env, spec: RolloutSpec, policy: flow.FlowPolicy, num_env
     return jitted_programs(env, spec, num_updates, eval_episodes)
 
 
-def evaluate_base(env: Env, spec: RolloutSpec, policy: flow.FlowPolicy, key: jax.Array, num_episodes: int,
+def evaluate_base(env: Env, spec: RolloutSpec, policy: flow.FlowPolicy | BasePolicy, key: jax.Array, num_episodes: int,
                   act_mode: ActMode = "warmup") -> float:
     """The base policy's success rate alone (no pi_rl: `warmup` or `base` noise) over `num_episodes`
     fresh episodes from `key`: the jitted simulator, or for a host env its step clocks with the
@@ -214,6 +214,12 @@ def updates_per_cycle(utd: float, transitions: int) -> int:
 
 
 
+def host_backend(policy) -> BasePolicy:
+    """A base policy as the host engine calls it: a flow policy compiled into a `FlowBackend`, a
+    backend (a served VLA, `arli.train.served_base`) as it is."""
+    return policy if isinstance(policy, BasePolicy) else FlowBackend(policy)
+
+
 def _row(tree, i: int):
     return jax.tree_util.tree_map(lambda x: x[i], tree)
 
@@ -222,11 +228,11 @@ class HostPrograms:
     """Warm-up, training and evaluation of a batch of runs (seeds x methods, stacked on the leading
     axis) on a host env; see the module docstring."""
 
-    def __init__(self, env, spec: RolloutSpec, policy: flow.FlowPolicy, num_envs: int, num_updates: int,
+    def __init__(self, env, spec: RolloutSpec, policy: flow.FlowPolicy | BasePolicy, num_envs: int, num_updates: int,
                  eval_episodes: int, seeds, rtc_scale):
         self.env, self.spec, self.N, self.E = env, spec, num_envs, eval_episodes
         self.seeds = np.asarray(seeds)
-        self.backend = FlowBackend(policy)
+        self.backend = host_backend(policy)
         scales = np.asarray(rtc_scale, np.float32)
         self.engines = [[Engine(spec, self.backend, None, "warmup", rtc_scale=float(r)) for _ in range(num_envs)]
                         for r in scales]

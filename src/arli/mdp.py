@@ -76,6 +76,9 @@ class RolloutSpec:
     rl_features: tuple[int, ...] | None = None
     """Observation indices pi_rl and the critic see (None: all). The base policy always gets the
     whole observation; `arli.pretrain.demos.varying_features` finds the non-constant ones."""
+    noise_dim: int | None = None
+    """Size of one step of the base policy's noise where it differs from the action's (a VLA's
+    zero-padded `max_action_dim`, e.g. 32 for 14 joints); None: the action's."""
 
     def __post_init__(self):
         if self.rtc is not None and self.timing.mode != "async":
@@ -114,7 +117,7 @@ class RolloutSpec:
     def w_dim(self, action_dim: int, noise_dim: int | None = None) -> int:
         """Size of pi_rl's output (w, or a_res for residual RL); `noise_dim` is the size of one step of
         the base policy's noise where it differs from the action's (a VLA's padded `max_action_dim`)."""
-        return action_dim if self.residual else dsrl.w_dim(self.noise, self.timing.H, noise_dim or action_dim)
+        return action_dim if self.residual else dsrl.w_dim(self.noise, self.timing.H, noise_dim or self.noise_dim or action_dim)
 
     @property
     def transitions_per_cycle(self) -> int:

@@ -30,6 +30,9 @@ class FinetuneConfig:
     """sync | dsrl | dsrl_rtc | arli_actions | arli_state | arli | arli_rtc."""
     base_policy: str | None = None
     """Path of a base policy file; None uses the one shipped for `env`."""
+    base_server: str | None = None
+    """`host:port` of an `arli serve` whose policy is the base instead (a LeRobot VLA served with
+    `--backend lerobot`), run through the host engine's step clock: a host env only."""
     timing: Timing = Timing()
     """Chunk length H, execute horizon e, delays d and d_rl (mode is set by the method)."""
     noise: NoiseConfig = NoiseConfig()

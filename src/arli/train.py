@@ -52,10 +52,14 @@ def setup(cfg: presets.FinetuneConfig) -> tuple[Env, RolloutSpec, flow.FlowPolic
     return setup_batch([cfg])[:3]
 
 
-def base_policy_digest(cfg: presets.FinetuneConfig) -> str:
-    """SHA-256 of the base policy file a config names (a run must resume on the same weights)."""
+def base_policy_digest(cfg: presets.FinetuneConfig, policy: Any = None) -> str:
+    """SHA-256 of the base policy file a config names (a run must resume on the same weights); for
+    a served base (`base_server`), of what the server says it serves (`policy`'s metadata)."""
     import hashlib
 
+    if cfg.base_server:
+        meta = policy.metadata.to_dict()
+        return hashlib.sha256(json.dumps(meta, sort_keys=True).encode()).hexdigest()
     return hashlib.sha256(registry.base_policy_path(cfg.env, cfg.base_policy).read_bytes()).hexdigest()
 
 
@@ -90,7 +94,7 @@ def setup_batch(cfgs) -> tuple[Env, RolloutSpec, flow.FlowPolicy, jax.Array, jax
         raise ConfigError("configs batched into one program must differ only in `method`; run them separately")
     env = registry.make_env(cfgs[0].env, cfgs[0].env_action_noise, cfgs[0].env_dense_reward)
     policy, meta = load_base_policy(cfgs[0], env)
-    specs = [rollout_spec(c, meta) for c in cfgs]
+    specs = [dataclasses.replace(rollout_spec(c, meta), noise_dim=base_noise_dim(policy)) for c in cfgs]
     plain = {dataclasses.replace(s, rtc=None) for s in specs}
     if len(plain) > 1 or len({sac_config(c) for c in cfgs}) > 1:
         raise ConfigError(
@@ -104,8 +108,11 @@ def setup_batch(cfgs) -> tuple[Env, RolloutSpec, flow.FlowPolicy, jax.Array, jax
     return env, spec, policy, seeds, rtc_scale
 
 
-def load_base_policy(cfg: presets.FinetuneConfig, env: Env) -> tuple[flow.FlowPolicy, dict]:
-    """The frozen base policy named by the config, checked against the environment."""
+def load_base_policy(cfg: presets.FinetuneConfig, env: Env) -> tuple[Any, dict]:
+    """The frozen base policy named by the config, checked against the environment: a flow policy
+    from its file, or with `base_server` the served policy (`served_base`)."""
+    if cfg.base_server:
+        return served_base(cfg, env)
     path = registry.base_policy_path(cfg.env, cfg.base_policy)
     policy, meta = flow.load_policy(path)
     pc = policy.config
@@ -116,6 +123,35 @@ def load_base_policy(cfg: presets.FinetuneConfig, env: Env) -> tuple[flow.FlowPo
             f"H={cfg.timing.H}; pass a matching --base-policy or set --timing.H {pc.H}"
         )
     return policy, meta
+
+
+def base_noise_dim(policy: Any) -> int | None:
+    """One step of a served base's noise where a backend says it (a VLA's padded `max_action_dim`);
+    None for a flow policy, whose noise is its action's."""
+    m = getattr(policy, "metadata", None)
+    return None if m is None else m.noise_shape[-1]
+
+
+def served_base(cfg: presets.FinetuneConfig, env: Env) -> tuple[Any, dict]:
+    """The base policy behind `cfg.base_server` as the host engine calls it: a feature-map policy (a
+    VLA) fed the env's view vectors (`protocol.ViewBackend`), checked against the environment; its
+    metadata stands in for a policy file's."""
+    from arli.envs.base import view_image_shape
+    from arli.policies import remote
+    from arli.policies.protocol import ViewBackend
+
+    if not is_host(env):
+        raise ConfigError(f"a served base policy runs on the host engine's step clock; {cfg.env!r} is a jitted env, "
+                          f"use its host/ form or an image env such as aloha/transfer_cube")
+    backend = remote.connect(cfg.base_server)
+    if backend.metadata.obs_features:
+        backend = ViewBackend(backend, view_image_shape(env))
+    m = backend.metadata
+    if (m.obs_shape, m.action_dim, m.H) != ((seen_dim(env),), env.action_dim, cfg.timing.H):
+        raise ConfigError(f"{cfg.base_server} serves {m.name!r} with obs {m.obs_shape}, action_dim={m.action_dim}, "
+                          f"H={m.H} but env {cfg.env!r} has obs ({seen_dim(env)},), action_dim={env.action_dim} and "
+                          f"the config has H={cfg.timing.H}; serve a policy for this env or set --timing.H {m.H}")
+    return backend, {"served": m.to_dict(), "server": cfg.base_server}
 
 
 def finetune(cfg: presets.FinetuneConfig, run_dir: str | Path, resume: bool = False, progress: bool = True) -> dict:
@@ -178,11 +214,10 @@ def _open_runs(runs: list[_Run], template: TrainState, resume: bool, digest: str
         if resume and r.ckpt.exists():
             part, meta = r.load(template)
             if meta.get("base_policy_sha256", digest) != digest:
-                raise ConfigError(
-                    f"{r.dir} was trained on another base policy file than "
-                    f"{registry.base_policy_path(r.cfg.env, r.cfg.base_policy)} holds now; pass the original with "
-                    "--base-policy or start a new run directory"
-                )
+                now = (f"{r.cfg.base_server} serves now" if r.cfg.base_server else
+                       f"{registry.base_policy_path(r.cfg.env, r.cfg.base_policy)} holds now")
+                raise ConfigError(f"{r.dir} was trained on another base policy than {now}; pass the original "
+                                  "with --base-policy / --base-server or start a new run directory")
             done.add(meta["iteration"])
             r.history = checkpoint.read_jsonl(r.metrics, max_iteration=meta["iteration"])
             if not r.history or r.history[-1].get("iteration") != meta["iteration"]:
@@ -227,7 +262,7 @@ def finetune_batch(cfgs, run_dirs, resume: bool = False, progress: bool = True) 
     warm_j, train_j, eval_j = block_programs(env, spec, policy, cfg.num_envs, num_updates, cfg.eval_episodes, seeds,
                                              rtc_scale)
     eval_key = lambda i: _eval_keys(seeds, i)
-    digest = base_policy_digest(cfg)
+    digest = base_policy_digest(cfg, policy)
     template = jax.vmap(lambda s: init_state(cfg, env, spec, s))(seeds)
 
     def save(ts, it):

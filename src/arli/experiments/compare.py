@@ -22,20 +22,24 @@ def stderr(x) -> float:
 
 
 def base_success_by_delay(cfg: presets.FinetuneConfig, delays, num_episodes: int, seed: int = 0,
-                          act_mode: mdp.ActMode = "warmup") -> dict:
-    """The base policy's success at each d (asynchronous naive, RTC, and synchronous execution),
-    under the config's env action noise, noise parametrisation and first-chunk rule. `act_mode`
-    "warmup" (default) draws the noise as a finetuning run's warm-up does (`loop.start_mode`, the
-    conditions finetuning starts from); "base" draws plain N(0, I)."""
+                          act_mode: mdp.ActMode = "warmup", executions=("async", "rtc", "sync")) -> dict:
+    """The base policy's success at each d (asynchronous naive, RTC, and synchronous execution, or
+    those of `executions`), under the config's env action noise, noise parametrisation and
+    first-chunk rule. `act_mode` "warmup" (default) draws the noise as a finetuning run's warm-up
+    does (`loop.start_mode`, the conditions finetuning starts from); "base" draws N(0, base_sigma^2 I)."""
     env = registry.make_env(cfg.env, cfg.env_action_noise, cfg.env_dense_reward)
     policy, _ = train.load_base_policy(cfg, env)
+    noise_dim = train.base_noise_dim(policy)
     out: dict[str, dict[str, float]] = {}
     for d in delays:
         row = {}
         d_rl = min(cfg.timing.d_rl, d)
         for name, mode, rtc in [("async", "async", None), ("rtc", "async", cfg.rtc), ("sync", "sync", None)]:
+            if name not in executions:
+                continue
             timing = dataclasses.replace(cfg.timing, d=d, d_rl=d_rl, mode=mode)
-            spec = mdp.RolloutSpec(timing=timing, rl_state="naive", rtc=rtc, noise=cfg.noise, b_w=cfg.sac.b_w)
+            spec = mdp.RolloutSpec(timing=timing, rl_state="naive", rtc=rtc, noise=cfg.noise, b_w=cfg.sac.b_w,
+                                   noise_dim=noise_dim)
             key = jax.random.fold_in(jax.random.PRNGKey(seed), d)
             row[name] = loop.evaluate_base(env, spec, policy, key, num_episodes, act_mode)
         out[str(d)] = row

@@ -133,7 +133,7 @@ class LeRobotBackend:
         batch: dict[str, Any] = {TASK_KEY: obs.get(TASK_KEY, self.task)}
         for key, f in self.metadata.obs_features.items():
             if f["dtype"] == "uint8":  # a camera frame [h, w, 3] -> LeRobot's float [3, h, w] in [0, 1]
-                batch[key] = torch.from_numpy(np.ascontiguousarray(obs[key])).permute(2, 0, 1).float() / 255.0
+                batch[key] = torch.from_numpy(np.array(obs[key], copy=True)).permute(2, 0, 1).float() / 255.0
             elif f["dtype"] != "str":
                 batch[key] = torch.from_numpy(np.array(obs[key], np.float32))
         return self.pre(batch)

@@ -5,7 +5,7 @@ The split is what ARLI's timing needs (docs/design.md section 2): the backbone (
 `s_{t-d}` as soon as a chunk is due, the action expert (`denoise`, fast) runs once `pi_rl` has chosen
 the noise `w`. Everything crossing the protocol is numpy (or an opaque context), so a backend can be
 arli's flow policy in this process (`FlowBackend`), a VLA in its own process behind the policy server
-(`arli.runtime.client.RemoteBackend`), or either with an emulated latency (`SlowBackend`).
+(`arli.policies.remote.RemoteBackend`), or either with an emulated latency (`SlowBackend`).
 
 Conventions every backend shares (recorded in `PolicyMetadata`):
 - the noise handed to `denoise` is the flow sampler's initial state `x_0 = w`, shape `[H, A]`
@@ -281,3 +281,55 @@ class SlowBackend:
             raise AttributeError(name)
         return getattr(self.inner, name)
 
+
+
+class ViewBackend:
+    """A backend that takes a map of features (a VLA: one camera as uint8 `[h, w, 3]`, the state, the
+    task) driven with an image env's flat view vectors (`arli.envs.base`: the `image_shape` image in
+    [0, 1], row-major, channels last, first; then the state): each vector is split, the image
+    rounded to uint8 and the map built with `task` (None: the server's default task). Its metadata
+    is the inner one's with the flat `obs_shape` and no `obs_features`, so the engine, the checks
+    and pi_rl see the vector a flow policy would."""
+
+    def __init__(self, inner: BasePolicy, image_shape: tuple[int, int, int] | None, task: str | None = None):
+        from arli.config import ConfigError
+
+        m = inner.metadata
+        cams = [k for k, f in m.obs_features.items() if f["dtype"] == "uint8"]
+        states = [k for k, f in m.obs_features.items() if f["dtype"] not in ("uint8", "str")]
+        if image_shape is None:
+            raise ConfigError(f"{m.name or 'the policy'} takes camera frames {cams} but the robot gives no image; "
+                              f"run it on an image env (e.g. --env aloha/transfer_cube)")
+        if len(cams) != 1 or len(states) != 1 or tuple(m.obs_features[cams[0]]["shape"]) != tuple(image_shape):
+            raise ConfigError(f"{m.name or 'the policy'} takes {m.obs_features}; an image env's view gives one "
+                              f"{tuple(image_shape)} camera frame and one state vector")
+        self.inner, self.task, self.image_shape = inner, task, tuple(image_shape)
+        self.camera, self.state = cams[0], states[0]
+        self._pixels = int(np.prod(image_shape))
+        state_dim = int(np.prod(m.obs_features[self.state]["shape"]))
+        self.metadata = dataclasses.replace(m, obs_shape=(self._pixels + state_dim,), obs_features={})
+
+    def features(self, obs: np.ndarray) -> dict[str, Any]:
+        """A flat view vector as the inner backend's feature map."""
+        a = check_obs(self.metadata, obs)
+        image = np.clip(np.rint(a[: self._pixels] * 255.0), 0, 255).astype(np.uint8).reshape(self.image_shape)
+        out: dict[str, Any] = {self.camera: image, self.state: a[self._pixels:]}
+        return out if self.task is None else out | {"task": self.task}
+
+    def encode(self, obs: np.ndarray) -> Any:
+        """The inner encode of the vector's feature map."""
+        return self.inner.encode(self.features(obs))
+
+    def denoise(self, context: Any, w: np.ndarray, guidance: rtc.Guidance | None = None) -> np.ndarray:
+        """The inner denoise."""
+        return self.inner.denoise(context, w, guidance)
+
+    def warmup(self, beta: float | None = None) -> None:
+        """Warm up the inner backend."""
+        self.inner.warmup(beta)
+
+    def __getattr__(self, name: str):
+        """Anything else (a remote backend's `reconnect`, `close`) is the inner backend's."""
+        if name == "inner":
+            raise AttributeError(name)
+        return getattr(self.inner, name)

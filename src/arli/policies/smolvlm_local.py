@@ -110,11 +110,13 @@ def write(path: str | Path, size: str = "tiny") -> Path:
 
 
 def new_smolvla(path: str | Path, state_dim: int, action_dim: int, cameras: tuple[str, ...] = ("top",),
-                size: str = "tiny", stats: dict | None = None, chunk_size: int = 50, seed: int = 0, **overrides) -> Path:
+                size: str = "tiny", stats: dict | None = None, chunk_size: int = 50, seed: int = 0,
+                camera_side: int | None = None, **overrides) -> Path:
     """A randomly initialised SmolVLA checkpoint directory (LeRobot's layout: `config.json`,
     `model.safetensors`, the pre/post-processor pipelines) with its backbone in `path/vlm` and
     `vlm_model_name: vlm`; `stats` (`{feature: {"mean", "std"}}` arrays) set its normalisation.
-    `overrides` are SmolVLAConfig fields (e.g. `num_steps`)."""
+    `camera_side` is the side of the camera frames it takes (default: the backbone's image size; the
+    policy resizes with padding to that). `overrides` are SmolVLAConfig fields (e.g. `num_steps`)."""
     import json
 
     import numpy as np
@@ -128,7 +130,8 @@ def new_smolvla(path: str | Path, state_dim: int, action_dim: int, cameras: tupl
     vlm = write(path / "vlm", size)
     side = SIZES[size].image_size
     inputs = {"observation.state": PolicyFeature(FeatureType.STATE, (state_dim,))}
-    inputs |= {f"observation.images.{c}": PolicyFeature(FeatureType.VISUAL, (3, side, side)) for c in cameras}
+    cam = camera_side or side
+    inputs |= {f"observation.images.{c}": PolicyFeature(FeatureType.VISUAL, (3, cam, cam)) for c in cameras}
     cfg = SmolVLAConfig(vlm_model_name=str(vlm.resolve()), load_vlm_weights=False, input_features=inputs,
                         output_features={"action": PolicyFeature(FeatureType.ACTION, (action_dim,))},
                         resize_imgs_with_padding=(side, side), num_vlm_layers=SIZES[size].text_layers,

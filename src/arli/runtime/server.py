@@ -1,7 +1,7 @@
 """A base policy behind a websocket server, in the protocol the openpi client expects, extended with
 split calls (docs/design.md section 8).
 
-Wire protocol (binary msgpack frames, numpy arrays as in `arli.runtime.wire`):
+Wire protocol (binary msgpack frames, numpy arrays as in `arli.policies.wire`):
 
 - on connect the server sends the policy metadata (`PolicyMetadata.to_dict()` plus `"obs_key"`,
   `"methods"` and `"server"`) before anything else;
@@ -15,7 +15,7 @@ Wire protocol (binary msgpack frames, numpy arrays as in `arli.runtime.wire`):
   thread, and in `encode` / `denoise` / the whole call;
 - an error (malformed msgpack, an oversized request, a wrong shape, an unknown context or method,
   an exception in the policy) is a text frame holding JSON `{"error": kind, "message": ...,
-  "server_timing": ...}`; the openpi client raises on text frames, `arli.runtime.client` raises
+  "server_timing": ...}`; the openpi client raises on text frames, `arli.policies.remote` raises
   `ServerError`. The connection stays open and the server keeps serving.
 
 Nothing non-finite crosses the server: a request whose observation, noise, RTC target, weights or
@@ -51,7 +51,7 @@ import numpy as np
 import websockets
 import websockets.asyncio.server as ws_server
 
-from arli.runtime import wire
+from arli.policies import wire
 from arli.policies.protocol import BasePolicy, check_guidance, check_noise, check_obs
 
 log = logging.getLogger(__name__)

@@ -18,7 +18,7 @@ import dataclasses
 from arli import mdp
 from arli.agents import sac
 from arli.config import ConfigError, Timing
-from arli.policies.protocol import BasePolicy, with_latency
+from arli.policies.protocol import BasePolicy, ViewBackend, with_latency
 from arli.policies.rtc import RTCConfig
 from arli.runtime import realtime
 from arli.runtime.robot import Robot
@@ -49,9 +49,9 @@ class Session:
 
     def __post_init__(self):
         if self.server is not None:
-            host, _, port = self.server.rpartition(":")
-            if not host or not port.isdigit():
-                raise ConfigError(f"--server must be host:port, got {self.server!r}")
+            from arli.policies.remote import parse_address
+
+            parse_address(self.server)
 
 
 def make_robot(s: Session) -> Robot:
@@ -70,11 +70,9 @@ def make_backend(s: Session) -> BasePolicy:
     """The session's base policy: behind `server` (reconnecting when the connection drops), or the
     task's policy in this process; slowed down by `backbone_latency_ms` per encode if set."""
     if s.server:
-        from arli.runtime.client import PolicyClient, RemoteBackend
+        from arli.policies import remote
 
-        host, _, port = s.server.rpartition(":")
-        remote = RemoteBackend(PolicyClient(host, int(port), timeout_s=s.server_timeout_s, api_key=s.api_key))
-        return with_latency(remote, s.backbone_latency_ms)
+        return with_latency(remote.connect(s.server, s.server_timeout_s, s.api_key), s.backbone_latency_ms)
     return local_backend(s.env, s.base_policy, s.backbone_latency_ms)
 
 
@@ -88,6 +86,12 @@ def local_backend(env: str, base_policy: str | None, backbone_latency_ms: float 
     path = registry.base_policy_path(env, base_policy)
     policy, _ = flow.load_policy(path)
     return with_latency(FlowBackend(policy, name=path.name), backbone_latency_ms)
+
+
+def fit_view(backend: BasePolicy, robot: Robot) -> BasePolicy:
+    """A backend that takes a feature map (a VLA behind `arli serve --backend lerobot`) as one that
+    takes the robot's flat view vectors (`protocol.ViewBackend`); any other backend as it is."""
+    return ViewBackend(backend, getattr(robot, "image_shape", None)) if backend.metadata.obs_features else backend
 
 
 def check_fit(backend: BasePolicy, robot: Robot, s: Session) -> None:
@@ -107,7 +111,7 @@ def close(backend: BasePolicy) -> None:
 def open_session(s: Session) -> tuple[Robot, BasePolicy]:
     """The session's robot and backend, checked to fit each other."""
     robot = make_robot(s)
-    backend = make_backend(s)
+    backend = fit_view(make_backend(s), robot)
     check_fit(backend, robot, s)
     return robot, backend
 

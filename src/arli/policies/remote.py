@@ -1,4 +1,6 @@
-"""Client of `arli.runtime.server` (and of any openpi-style policy server for plain `infer`).
+"""A base policy behind a policy server: the client of `arli.runtime.server` (and of any
+openpi-style policy server for plain `infer`), in the policies layer so that every driver (the
+step clock of `arli train` as well as the wall clock) can run a served base.
 
 `PolicyClient` is a synchronous websocket connection: the metadata message is read on connect,
 then `infer(obs)` / `encode(obs)` / `denoise(context, w, guidance)` each send one msgpack request
@@ -20,8 +22,9 @@ import numpy as np
 import websockets
 import websockets.sync.client as ws_client
 
+from arli.config import ConfigError
 from arli.policies import rtc
-from arli.runtime import wire
+from arli.policies import wire
 from arli.policies.protocol import BackendError, PolicyMetadata, as_wire_obs, example_obs
 
 
@@ -173,3 +176,20 @@ class RemoteBackend:
         g = None if beta is None else rtc.Guidance(np.zeros(m.chunk_shape, np.float32), np.zeros(m.H, np.float32), beta)
         self.client.denoise(ctx, np.zeros(m.noise_shape, np.float32), g, release=False)
         self.denoise(ctx, np.zeros(m.noise_shape, np.float32))
+
+
+def parse_address(address: str) -> tuple[str, int]:
+    """`host:port` -> (host, port), or a ConfigError saying what to pass."""
+    host, _, port = address.rpartition(":")
+    if not host or not port.isdigit():
+        raise ConfigError(f"a server address must be host:port, got {address!r}")
+    return host, int(port)
+
+
+def connect(address: str, timeout_s: float = 30.0, api_key: str | None = None,
+            connect_timeout_s: float = 10.0) -> RemoteBackend:
+    """The policy served at `host:port` as a base policy (ConnectionError if no server answers
+    within `connect_timeout_s`; a reply may take `timeout_s`)."""
+    host, port = parse_address(address)
+    return RemoteBackend(PolicyClient(host, port, timeout_s=timeout_s, api_key=api_key,
+                                      connect_timeout_s=connect_timeout_s))
