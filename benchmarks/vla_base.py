@@ -23,8 +23,6 @@ import dataclasses
 import hashlib
 import json
 import os
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -32,22 +30,7 @@ from arli import checkpoint, presets
 from arli.agents import dsrl
 from arli.experiments.compare import base_success_by_delay
 from arli.pretrain.aloha_dataset import TASK
-
-
-def serve(policy_path: str, port: int, cpu: int | None) -> subprocess.Popen:
-    """`arli serve --backend lerobot` on `port`, returned once it says it is serving."""
-    cmd = [sys.executable, "-m", "arli.cli", "serve", "--backend", "lerobot", "--policy-path", policy_path,
-           "--task", TASK, "--port", str(port), "--device", "cpu"]
-    if cpu is not None:
-        cmd = ["taskset", "-c", str(cpu), *cmd]
-    env = dict(os.environ, PYTHONUNBUFFERED="1", HF_HUB_OFFLINE="1", OMP_NUM_THREADS="1")
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
-    lines = []
-    for line in proc.stdout:
-        lines.append(line)
-        if "serving" in line:
-            return proc
-    raise RuntimeError("arli serve stopped before serving:\n" + "".join(lines[-30:]))
+from arli.runtime import server
 
 
 def digest(policy_path: str) -> str:
@@ -88,7 +71,9 @@ def main(argv=None) -> None:
         "wall_s": old.get("wall_s", 0.0) if same else 0.0, "commands": (old.get("commands", []) if same else []),
     }
     record["commands"].append(record["command"])
-    proc = serve(args.policy_path, args.port, args.server_cpu)
+    proc = server.spawn(["--backend", "lerobot", "--policy-path", args.policy_path, "--task", TASK, "--port",
+                         str(args.port), "--device", "cpu"], cpu=args.server_cpu,
+                        env=dict(os.environ, HF_HUB_OFFLINE="1", OMP_NUM_THREADS="1"))
     try:
         for d in args.delays:
             for ex in args.executions:

@@ -6,11 +6,7 @@ server serves it in openpi-client's wire format from its own process."""
 
 from __future__ import annotations
 
-import os
 import socket
-import subprocess
-import sys
-import time
 
 import msgpack
 import numpy as np
@@ -20,6 +16,7 @@ import torch
 from arli.policies import smolvlm_local
 from arli.policies.lerobot import LeRobotBackend
 from arli.policies.rtc import Guidance
+from arli.runtime import server
 
 S, A, TASK = 6, 5, "transfer the cube"
 STATS = {"observation.state": {"mean": np.linspace(-1, 1, S), "std": np.full(S, 2.0)},
@@ -176,17 +173,8 @@ def test_arli_serve_lerobot_in_its_own_process_speaks_the_openpi_wire_format(ckp
     from test_runtime_server import openpi_array, openpi_unpack
 
     port = _free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "arli.cli", "serve", "--backend", "lerobot", "--policy-path",
-                             str(ckpt), "--task", TASK, "--port", str(port)], stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True, env=os.environ | {"PYTHONUNBUFFERED": "1"})
+    proc = server.spawn(["--backend", "lerobot", "--policy-path", str(ckpt), "--task", TASK, "--port", str(port)])
     try:
-        deadline, lines = time.monotonic() + 180, []
-        for line in proc.stdout:
-            lines.append(line)
-            if "serving" in line:
-                break
-            assert time.monotonic() < deadline, "".join(lines)
-        assert proc.poll() is None, "".join(lines)
         o, w = obs(9), np.zeros((50, 32), np.float32)
         with ws_client.connect(f"ws://127.0.0.1:{port}", max_size=None) as ws:
             meta = openpi_unpack(ws.recv(timeout=30))

@@ -7,10 +7,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
-import subprocess
-import sys
-import time
 
 import numpy as np
 import pytest
@@ -19,6 +15,7 @@ from arli.config import ConfigError
 from arli.policies import smolvlm_local
 from arli.policies.lerobot import LeRobotBackend
 from arli.policies.protocol import ViewBackend
+from arli.runtime import server
 
 S = A = 14
 SIDE = 64  # AlohaTransferCube's view: a 64x64 top camera, then the 14 joint positions
@@ -66,19 +63,6 @@ def test_a_served_base_needs_a_host_env():
         train.load_base_policy(cfg, registry.make_env("toy"))
 
 
-def _serve(ckpt, port: int) -> subprocess.Popen:
-    proc = subprocess.Popen([sys.executable, "-m", "arli.cli", "serve", "--backend", "lerobot", "--policy-path", str(ckpt),
-                             "--task", "transfer the cube", "--port", str(port)], stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True, env=os.environ | {"PYTHONUNBUFFERED": "1"})
-    deadline, lines = time.monotonic() + 180, []
-    for line in proc.stdout:
-        lines.append(line)
-        if "serving" in line:
-            return proc
-        assert time.monotonic() < deadline, "".join(lines)
-    raise AssertionError("".join(lines))
-
-
 @pytest.mark.slow
 def test_arli_trains_on_aloha_against_a_served_vla(ckpt, tmp_path, monkeypatch):
     """`train.finetune` with `base_server`: the step clock calls the VLA behind the server with the
@@ -95,7 +79,8 @@ def test_arli_trains_on_aloha_against_a_served_vla(ckpt, tmp_path, monkeypatch):
     short = aloha.make_aloha
     monkeypatch.setattr(aloha, "make_aloha", lambda cfg: short(dataclasses.replace(cfg, max_steps=48)))  # short episodes
     port = _free_port()
-    proc = _serve(ckpt, port)
+    proc = server.spawn(["--backend", "lerobot", "--policy-path", str(ckpt), "--task", "transfer the cube", "--port",
+                         str(port)])
     try:
         run = presets.FinetuneConfig(
             env="aloha/transfer_cube", method="arli", base_server=f"127.0.0.1:{port}", timing=Timing(8, 4, 2, 1),

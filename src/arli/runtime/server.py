@@ -310,3 +310,34 @@ class PolicyServer:
         if self._thread is not None:
             self._thread.join(timeout=10.0)
         self._executor.shutdown(wait=False)
+
+
+def spawn(args: list[str], cpu: int | None = None, timeout_s: float = 180.0, env: dict | None = None):
+    """`arli serve ARGS` in a process of its own (pinned to core `cpu` if given), returned once it
+    serves; its later output is drained in the background (the last lines kept in `.lines`). A
+    RuntimeError with its output if it stops first or takes longer than `timeout_s` to start."""
+    import collections
+    import os
+    import subprocess
+    import sys
+
+    cmd = [sys.executable, "-m", "arli.cli", "serve", *args]
+    proc = subprocess.Popen(["taskset", "-c", str(cpu), *cmd] if cpu is not None else cmd, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, env=(env or os.environ) | {"PYTHONUNBUFFERED": "1"})
+    lines: collections.deque[str] = collections.deque(maxlen=200)
+    ready = threading.Event()
+
+    def read() -> None:
+        for line in proc.stdout:
+            lines.append(line)
+            if line.startswith("serving"):
+                ready.set()
+
+    threading.Thread(target=read, daemon=True).start()
+    deadline = time.monotonic() + timeout_s
+    while not ready.wait(0.2):
+        if proc.poll() is not None or time.monotonic() > deadline:
+            proc.kill()
+            raise RuntimeError(f"`arli serve {' '.join(args)}` did not start serving:\n" + "".join(lines))
+    proc.lines = lines
+    return proc
