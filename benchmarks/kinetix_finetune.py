@@ -155,7 +155,7 @@ def override(cfg, items: list[str]):
     return cfg
 
 
-def main() -> None:
+def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", default="cpu_kinetix")
     p.add_argument("--tasks", nargs="+", default=["l/mjc_swimmer", "l/mjc_walker", "l/car_launch"])
@@ -188,7 +188,7 @@ def main() -> None:
                    help="join the summary.json of these results folders into --out, without training")
     p.add_argument("--plot-only", action="store_true",
                    help="redraw the per-task plots of an existing summary.json and recompute its derived fields")
-    args = p.parse_args()
+    args = p.parse_args(argv)
     if args.out is None:
         # a run with env noise never merges with a noise-free summary, so it must not overwrite one
         args.out = "results/kinetix/finetune" + (f"_noise{args.env_action_noise:g}" if args.env_action_noise else "")

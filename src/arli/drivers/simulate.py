@@ -252,6 +252,19 @@ def evaluate(
 
     Cycles run until every episode has ended (at most the cycles `env.max_steps` needs), so an
     evaluation whose episodes all finish early stops early."""
+    def play(carry, k, starting):
+        carry, _, _, stats = run_cycle(env, spec, policy, agent, act_mode, carry, k, auto_reset=False,
+                                       rtc_scale=rtc_scale, starting=starting)
+        return carry, stats
+
+    return run_episodes(env, spec, key, num_episodes, play).mean()
+
+
+def run_episodes(env: Env, spec: RolloutSpec, key: jax.Array, num_episodes: int, play) -> jax.Array:
+    """Which of `num_episodes` fresh episodes from `key` succeed -> `[num_episodes]` bool: every
+    cycle is `play(carry, key, starting) -> (carry, stats)` of one episode (vmapped over them, an
+    ended episode frozen), run until every episode has ended, at most the cycles `env.max_steps`
+    needs. Every episode starts in the first cycle and none after it: two plans known at trace time."""
     n_cycles = schedule.episode_cycles(spec.timing, env.max_steps)
     k_init, k_run = jax.random.split(key)
     carries = jax.vmap(lambda k: init_carry(env, spec, k))(jax.random.split(k_init, num_episodes))
@@ -259,18 +272,13 @@ def evaluate(
 
     def cycle(c, starting: bool):
         i, carries, successes = c
-        step_keys = jax.random.split(keys[i], num_episodes)
-        carries, _, _, stats = jax.vmap(
-            lambda c, kk: run_cycle(env, spec, policy, agent, act_mode, c, kk, auto_reset=False,
-                                    rtc_scale=rtc_scale, starting=starting)
-        )(carries, step_keys)
+        carries, stats = jax.vmap(lambda c, k: play(c, k, starting))(carries, jax.random.split(keys[i], num_episodes))
         return i + 1, carries, successes | stats["successes"]
 
     def running(c):
         i, carries, _ = c
         return (i < n_cycles) & ~carries.finished.all()
 
-    # every episode starts in the first cycle and none after it: two plans known at trace time
     first = cycle((jnp.int32(0), carries, jnp.zeros((num_episodes,), bool)), starting=True)
     _, _, successes = jax.lax.while_loop(running, lambda c: cycle(c, starting=False), first)
-    return successes.mean()
+    return successes

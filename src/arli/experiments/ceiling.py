@@ -25,7 +25,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from arli import mdp, schedule
+from arli import mdp
 from arli.drivers import simulate as sim
 from arli.envs.base import Env
 from arli.mdp import RolloutSpec
@@ -82,23 +82,10 @@ def decide(env: Env, spec: RolloutSpec, policy: flow.FlowPolicy, cfg: OracleConf
 def evaluate(env: Env, spec: RolloutSpec, policy: flow.FlowPolicy, cfg: OracleConfig, key: jax.Array,
              num_episodes: int, rtc_scale: float = 1.0, score_env: Env | None = None) -> jax.Array:
     """The oracle's success over `num_episodes` fresh episodes -> [num_episodes] bool (one jitted
-    program; cycles run until every episode has ended, as `arli.drivers.simulate.evaluate`)."""
-    n_cycles = schedule.episode_cycles(spec.timing, env.max_steps)
-    k_init, k_run = jax.random.split(key)
-    carries = jax.vmap(lambda k: sim.init_carry(env, spec, k))(jax.random.split(k_init, num_episodes))
-    keys = jax.random.split(k_run, n_cycles)
+    program; cycles run until every episode has ended, `arli.drivers.simulate.run_episodes`)."""
 
-    def cycle(c, starting: bool):
-        i, carries, successes = c
-        carries, stats, _ = jax.vmap(
-            lambda c, k: decide(env, spec, policy, cfg, c, k, starting, rtc_scale, score_env)
-        )(carries, jax.random.split(keys[i], num_episodes))  # an ended episode freezes (finished)
-        return i + 1, carries, successes | stats["successes"]
+    def play(carry, k, starting):
+        carry, stats, _ = decide(env, spec, policy, cfg, carry, k, starting, rtc_scale, score_env)
+        return carry, stats
 
-    def running(c):
-        i, carries, _ = c
-        return (i < n_cycles) & ~carries.finished.all()
-
-    first = cycle((jnp.int32(0), carries, jnp.zeros((num_episodes,), bool)), starting=True)
-    _, _, successes = jax.lax.while_loop(running, lambda c: cycle(c, starting=False), first)
-    return successes
+    return sim.run_episodes(env, spec, key, num_episodes, play)

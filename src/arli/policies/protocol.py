@@ -249,15 +249,40 @@ def with_latency(backend: BasePolicy, encode_ms: float = 0.0) -> BasePolicy:
     return SlowBackend(backend, encode_ms=encode_ms) if encode_ms else backend
 
 
-class SlowBackend:
+class WrappedBackend:
+    """Another backend with one thing changed (the subclasses below); every call they leave alone,
+    and any other attribute (a remote backend's `reconnect`, `close`), is the inner backend's."""
+
+    def __init__(self, inner: BasePolicy):
+        self.inner, self.metadata = inner, inner.metadata
+
+    def encode(self, obs: Any) -> Any:
+        """The inner encode."""
+        return self.inner.encode(obs)
+
+    def denoise(self, context: Any, w: np.ndarray, guidance: rtc.Guidance | None = None) -> np.ndarray:
+        """The inner denoise."""
+        return self.inner.denoise(context, w, guidance)
+
+    def warmup(self, beta: float | None = None) -> None:
+        """Warm up the inner backend."""
+        self.inner.warmup(beta)
+
+    def __getattr__(self, name: str):
+        if name == "inner":
+            raise AttributeError(name)
+        return getattr(self.inner, name)
+
+
+class SlowBackend(WrappedBackend):
     """Another backend with added latency per call: emulates a VLA backbone (e.g. 80 ms at 50 Hz is
-    d = 4) or a slow action expert, for timing tests and benchmarks."""
+    d = 4) or a slow action expert, for timing tests and benchmarks; its warm-up runs without it."""
 
     def __init__(self, inner: BasePolicy, encode_ms: float = 0.0, denoise_ms: float = 0.0):
         if encode_ms < 0 or denoise_ms < 0:
             raise ValueError(f"added latencies must be >= 0 ms, got encode_ms={encode_ms}, denoise_ms={denoise_ms}")
-        self.inner, self.encode_ms, self.denoise_ms = inner, float(encode_ms), float(denoise_ms)
-        self.metadata = inner.metadata
+        super().__init__(inner)
+        self.encode_ms, self.denoise_ms = float(encode_ms), float(denoise_ms)
 
     def encode(self, obs: np.ndarray) -> Any:
         """The inner encode, then `encode_ms` more."""
@@ -271,19 +296,8 @@ class SlowBackend:
         time.sleep(self.denoise_ms / 1000.0)
         return out
 
-    def warmup(self, beta: float | None = None) -> None:
-        """Warm up the inner backend (without the added latency)."""
-        self.inner.warmup(beta)
 
-    def __getattr__(self, name: str):
-        """Anything else (a remote backend's `reconnect`) is the inner backend's."""
-        if name == "inner":
-            raise AttributeError(name)
-        return getattr(self.inner, name)
-
-
-
-class ViewBackend:
+class ViewBackend(WrappedBackend):
     """A backend that takes a map of features (a VLA: one camera as uint8 `[h, w, 3]`, the state, the
     task) driven with an image env's flat view vectors (`arli.envs.base`: the `image_shape` image in
     [0, 1], row-major, channels last, first; then the state): each vector is split, the image
@@ -303,7 +317,8 @@ class ViewBackend:
         if len(cams) != 1 or len(states) != 1 or tuple(m.obs_features[cams[0]]["shape"]) != tuple(image_shape):
             raise ConfigError(f"{m.name or 'the policy'} takes {m.obs_features}; an image env's view gives one "
                               f"{tuple(image_shape)} camera frame and one state vector")
-        self.inner, self.task, self.image_shape = inner, task, tuple(image_shape)
+        super().__init__(inner)
+        self.task, self.image_shape = task, tuple(image_shape)
         self.camera, self.state = cams[0], states[0]
         self._pixels = int(np.prod(image_shape))
         state_dim = int(np.prod(m.obs_features[self.state]["shape"]))
@@ -319,17 +334,3 @@ class ViewBackend:
     def encode(self, obs: np.ndarray) -> Any:
         """The inner encode of the vector's feature map."""
         return self.inner.encode(self.features(obs))
-
-    def denoise(self, context: Any, w: np.ndarray, guidance: rtc.Guidance | None = None) -> np.ndarray:
-        """The inner denoise."""
-        return self.inner.denoise(context, w, guidance)
-
-    def warmup(self, beta: float | None = None) -> None:
-        """Warm up the inner backend."""
-        self.inner.warmup(beta)
-
-    def __getattr__(self, name: str):
-        """Anything else (a remote backend's `reconnect`, `close`) is the inner backend's."""
-        if name == "inner":
-            raise AttributeError(name)
-        return getattr(self.inner, name)
