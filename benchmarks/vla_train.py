@@ -89,7 +89,7 @@ def card(record: dict) -> str:
             f"- Data: `{record['demos']}` ({record['dataset'].get('episodes')} scripted episodes, "
             f"{record['dataset'].get('frames')} frames; top camera 64x64, joint state 14, task string).\n"
             f"- Training: `lerobot-train`, {record['steps']} steps of batch {record['batch_size']}, lr {record['lr']:g} "
-            f"(LeRobot's SmolVLA preset), seed {record['seed']}; loss {first.get('loss', float('nan')):.3f} at step "
+            f"(LeRobot's SmolVLA AdamW and cosine schedule), torch on {record.get('torch_threads', 1)} threads, seed {record['seed']}; loss {first.get('loss', float('nan')):.3f} at step "
             f"{first.get('step', 0):g} -> {last.get('loss', float('nan')):.3f} at step {last.get('step', 0):g}; "
             f"{record['wall_s'] / 60:.0f} min on {record['machine']}.\n"
             f"- Command: `{record['command']}`\n- LeRobot: `{' '.join(Path(a).name if i == 0 else a for i, a in enumerate(record['lerobot_train']))}`\n"
