@@ -138,14 +138,12 @@ def served_base(cfg: presets.FinetuneConfig, env: Env) -> tuple[Any, dict]:
     metadata stands in for a policy file's."""
     from arli.envs.base import view_image_shape
     from arli.policies import remote
-    from arli.policies.protocol import ViewBackend
+    from arli.policies.protocol import as_view
 
     if not is_host(env):
         raise ConfigError(f"a served base policy runs on the host engine's step clock; {cfg.env!r} is a jitted env, "
                           f"use its host/ form or an image env such as aloha/transfer_cube")
-    backend = remote.connect(cfg.base_server)
-    if backend.metadata.obs_features:
-        backend = ViewBackend(backend, view_image_shape(env))
+    backend = as_view(remote.connect(cfg.base_server), view_image_shape(env))
     m = backend.metadata
     if (m.obs_shape, m.action_dim, m.H) != ((seen_dim(env),), env.action_dim, cfg.timing.H):
         raise ConfigError(f"{cfg.base_server} serves {m.name!r} with obs {m.obs_shape}, action_dim={m.action_dim}, "

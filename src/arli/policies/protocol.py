@@ -334,3 +334,9 @@ class ViewBackend(WrappedBackend):
     def encode(self, obs: np.ndarray) -> Any:
         """The inner encode of the vector's feature map."""
         return self.inner.encode(self.features(obs))
+
+
+def as_view(backend: BasePolicy, image_shape: tuple[int, int, int] | None) -> BasePolicy:
+    """A backend that takes a feature map (a VLA) as one that takes an image env's view vectors
+    (`ViewBackend`); any other backend as it is."""
+    return ViewBackend(backend, image_shape) if backend.metadata.obs_features else backend

@@ -18,7 +18,7 @@ import dataclasses
 from arli import mdp
 from arli.agents import sac
 from arli.config import ConfigError, Timing
-from arli.policies.protocol import BasePolicy, ViewBackend, with_latency
+from arli.policies.protocol import BasePolicy, as_view, with_latency
 from arli.policies.rtc import RTCConfig
 from arli.runtime import realtime
 from arli.runtime.robot import Robot
@@ -91,7 +91,7 @@ def local_backend(env: str, base_policy: str | None, backbone_latency_ms: float 
 def fit_view(backend: BasePolicy, robot: Robot) -> BasePolicy:
     """A backend that takes a feature map (a VLA behind `arli serve --backend lerobot`) as one that
     takes the robot's flat view vectors (`protocol.ViewBackend`); any other backend as it is."""
-    return ViewBackend(backend, getattr(robot, "image_shape", None)) if backend.metadata.obs_features else backend
+    return as_view(backend, getattr(robot, "image_shape", None))
 
 
 def check_fit(backend: BasePolicy, robot: Robot, s: Session) -> None:
