@@ -48,7 +48,7 @@ def method_config(a: argparse.Namespace, method: str, timing: dict | None) -> on
                                                                    ("buffer_capacity", a.buffer_capacity)) if v is not None})
     d = {"d": timing["d"], "d_rl": timing["d_rl"]} if timing else ({"d": a.d, "d_rl": a.d_rl} if a.d is not None else {})
     return dataclasses.replace(base, env=a.env, env_action_noise=a.env_action_noise, method=method, rl_obs=a.rl_obs,
-                               backbone_latency_ms=a.backbone_latency_ms, duration_s=a.duration_s,
+                               backbone_latency_ms=a.backbone_latency_ms, duration_s=a.duration_s, server=a.server,
                                learner=learner, verbose=not a.quiet, **d)
 
 
@@ -147,7 +147,7 @@ def aggregate(per_seed: list[dict], n: int) -> dict:
             "successes_per_hour_last20": {"mean": float(sph.mean()), "stderr": stderr(sph), "per_seed": sph.tolist()}}
 
 
-def main() -> None:
+def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--env", default="kinetix/l/mjc_swimmer")
     p.add_argument("--env-action-noise", type=float, default=0.1)
@@ -169,8 +169,10 @@ def main() -> None:
     p.add_argument("--buffer-capacity", type=int, default=None)
     p.add_argument("--runs-dir", default="runs/online_bench")
     p.add_argument("--out-dir", default="results/runtime/online")
+    p.add_argument("--server", default=None, metavar="HOST:PORT",
+                   help="the base policy behind `arli serve` (benchmarks/vla_online.py starts a LeRobot one)")
     p.add_argument("--quiet", action="store_true")
-    a = p.parse_args()
+    a = p.parse_args(argv)
     if (a.d is None) != (a.d_rl is None):
         p.error("pass both --d and --d-rl, or neither")
     runs, out = Path(a.runs_dir), Path(a.out_dir)
@@ -192,7 +194,7 @@ def main() -> None:
         n = min(len(r["success"]) for r in per_seed)
         results[method] = {**aggregate(per_seed, n), "per_seed": per_seed}
     summary = {"benchmark": "runtime_online", "env": a.env, "env_action_noise": a.env_action_noise,
-               "backbone_latency_ms": a.backbone_latency_ms, "preset": a.preset, "rl_obs": a.rl_obs,
+               "backbone_latency_ms": a.backbone_latency_ms, "preset": a.preset, "rl_obs": a.rl_obs, "server": a.server,
                "learner": dataclasses.asdict(method_config(a, a.methods[0], timing).learner),
                "min_episodes": a.min_episodes, "seeds": a.seeds,
                "d": timing["d"], "d_rl": timing["d_rl"], "H": timing["H"], "e": timing["e"], "rate_hz": timing["rate_hz"],

@@ -37,6 +37,16 @@ def digest(policy_path: str) -> str:
     return hashlib.sha256((Path(policy_path) / "model.safetensors").read_bytes()).hexdigest()
 
 
+def serve(policy_path: str, port: int, cpu: int | None):
+    """`arli serve --backend lerobot` on the checkpoint at `policy_path`, on the CPU with one torch
+    thread (pinned to core `cpu` if given), offline; returned once it serves."""
+    if not (Path(policy_path) / "config.json").exists():
+        raise SystemExit(f"{policy_path} is not a LeRobot checkpoint directory (no config.json): "
+                         "benchmarks/vla_train.py writes one to <out>/policy")
+    return server.spawn(["--backend", "lerobot", "--policy-path", policy_path, "--task", TASK, "--port", str(port),
+                         "--device", "cpu"], cpu=cpu, env=dict(os.environ, HF_HUB_OFFLINE="1", OMP_NUM_THREADS="1"))
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--policy-path", required=True, help="a LeRobot checkpoint directory (benchmarks/vla_train.py's <out>/policy)")
@@ -71,9 +81,7 @@ def main(argv=None) -> None:
         "wall_s": old.get("wall_s", 0.0) if same else 0.0, "commands": (old.get("commands", []) if same else []),
     }
     record["commands"].append(record["command"])
-    proc = server.spawn(["--backend", "lerobot", "--policy-path", args.policy_path, "--task", TASK, "--port",
-                         str(args.port), "--device", "cpu"], cpu=args.server_cpu,
-                        env=dict(os.environ, HF_HUB_OFFLINE="1", OMP_NUM_THREADS="1"))
+    proc = serve(args.policy_path, args.port, args.server_cpu)
     try:
         for d in args.delays:
             for ex in args.executions:

@@ -15,14 +15,10 @@ noise. The summary has the Kinetix finetuning schema; runs resume from `--runs`.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
-from pathlib import Path
 
 import kinetix_finetune
-
-from arli.pretrain.aloha_dataset import TASK
-from arli.runtime import server
+import vla_base
 
 
 def main(argv=None) -> None:
@@ -37,11 +33,7 @@ def main(argv=None) -> None:
     p.add_argument("--out", default="results/vla/finetune")
     p.add_argument("--runs", default="runs/vla/finetune")
     args = p.parse_args(argv)
-    if not (Path(args.policy_path) / "config.json").exists():
-        p.error(f"{args.policy_path} is not a LeRobot checkpoint directory (no config.json)")
-    proc = server.spawn(["--backend", "lerobot", "--policy-path", args.policy_path, "--task", TASK, "--port",
-                         str(args.port), "--device", "cpu"], cpu=args.server_cpu,
-                        env=dict(os.environ, HF_HUB_OFFLINE="1", OMP_NUM_THREADS="1"))
+    proc = vla_base.serve(args.policy_path, args.port, args.server_cpu)
     try:
         kinetix_finetune.main(["--preset", "cpu_aloha", "--tasks", "aloha/transfer_cube", "--methods", *args.methods,
                                "--workers", "1", "--seeds", *args.seeds, "--env-steps", args.env_steps,
