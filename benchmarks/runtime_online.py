@@ -49,6 +49,7 @@ def method_config(a: argparse.Namespace, method: str, timing: dict | None) -> on
     d = {"d": timing["d"], "d_rl": timing["d_rl"]} if timing else ({"d": a.d, "d_rl": a.d_rl} if a.d is not None else {})
     return dataclasses.replace(base, env=a.env, env_action_noise=a.env_action_noise, method=method, rl_obs=a.rl_obs,
                                backbone_latency_ms=a.backbone_latency_ms, duration_s=a.duration_s, server=a.server,
+                               **({"rate_hz": a.rate_hz} if a.rate_hz is not None else {}),
                                learner=learner, verbose=not a.quiet, **d)
 
 
@@ -169,6 +170,7 @@ def main(argv=None) -> None:
     p.add_argument("--buffer-capacity", type=int, default=None)
     p.add_argument("--runs-dir", default="runs/online_bench")
     p.add_argument("--out-dir", default="results/runtime/online")
+    p.add_argument("--rate-hz", type=float, default=None, help="the robot's control rate (default: the preset's)")
     p.add_argument("--server", default=None, metavar="HOST:PORT",
                    help="the base policy behind `arli serve` (benchmarks/vla_online.py starts a LeRobot one)")
     p.add_argument("--quiet", action="store_true")
