@@ -23,8 +23,8 @@ _CACHE_ENV = "ARLI_TEST_COMPILATION_CACHE"
 def _load_triton_before_mesa() -> None:
     """Triton (torch's kernel compiler, which LeRobot's torchvision import pulls in through
     torch._dynamo) carries its own LLVM in libtriton.so; loading it into a process that has already
-    loaded Mesa's llvmpipe (MuJoCo's EGL renderer, in the Aloha tests) segfaults in the dynamic
-    loader, while the other order works. A test process runs both, so it loads triton first. The
+    loaded Mesa's llvmpipe (MuJoCo's EGL renderer, in the Aloha tests) segfaults while libtriton
+    loads, while the other order works. A test process runs both, so it loads triton first. The
     product never does: the LeRobot backend runs in `arli serve`'s own process."""
     try:
         import triton  # noqa: F401
