@@ -9,8 +9,8 @@ The checkpoint is served by `arli serve --backend lerobot` in its own process, p
 --server`: H 50 / e 25, d 20 / d_rl 10 ticks, the VLA fed the top camera, joint state and the task
 string, pi_rl a pixel SAC on the 64x64 image and the joint state. Two cores hold three busy
 processes: the learner keeps core 1 to itself, the server shares core 0 with the robot loop, and the
-robot runs at 25 Hz, so that d = 20 ticks (800 ms) covers the VLA's RTC call on a shared core
-(450 ms p50, 870 ms p95 at 50 Hz: `results/vla/online_smoke_shared_core.json`). At 50 Hz the robot loop
+robot runs at 25 Hz (d = 20 ticks is 800 ms, d_rl = 10 ticks 400 ms; on a shared core at 50 Hz the
+VLA's RTC call took 450 ms p50 and 870 ms p95: `results/vla/online_smoke_shared_core.json`). At 50 Hz the robot loop
 fills a core by itself, and a server on the learner's core still answered late (438 ms p50) and left
 the learner 216 gradient steps in 20 minutes (`results/vla/online_server_on_learner_core/`).
 
