@@ -37,12 +37,17 @@ def digest(policy_path: str) -> str:
     return hashlib.sha256((Path(policy_path) / "model.safetensors").read_bytes()).hexdigest()
 
 
-def serve(policy_path: str, port: int, cpu: int | None):
-    """`arli serve --backend lerobot` on the checkpoint at `policy_path`, on the CPU with one torch
-    thread (pinned to core `cpu` if given), offline; returned once it serves."""
+def check_policy_path(policy_path: str) -> None:
+    """Exit with what to do unless `policy_path` is a LeRobot checkpoint directory."""
     if not (Path(policy_path) / "config.json").exists():
         raise SystemExit(f"{policy_path} is not a LeRobot checkpoint directory (no config.json): "
                          "benchmarks/vla_train.py writes one to <out>/policy")
+
+
+def serve(policy_path: str, port: int, cpu: int | None):
+    """`arli serve --backend lerobot` on the checkpoint at `policy_path`, on the CPU with one torch
+    thread (pinned to core `cpu` if given), offline; returned once it serves."""
+    check_policy_path(policy_path)
     return server.spawn(["--backend", "lerobot", "--policy-path", policy_path, "--task", TASK, "--port", str(port),
                          "--device", "cpu"], cpu=cpu, env=dict(os.environ, HF_HUB_OFFLINE="1", OMP_NUM_THREADS="1"))
 
@@ -59,9 +64,7 @@ def main(argv=None) -> None:
     p.add_argument("--server-cpu", type=int, default=None, help="core to pin the server to")
     p.add_argument("--out", default="results/vla/base.json")
     args = p.parse_args(argv)
-    if not (Path(args.policy_path) / "config.json").exists():
-        p.error(f"{args.policy_path} is not a LeRobot checkpoint directory (no config.json); train one with "
-                "benchmarks/vla_train.py")
+    check_policy_path(args.policy_path)  # before its weights are hashed
 
     base = presets.get_preset("cpu_aloha")
     noise = dsrl.NoiseConfig(kind="full", base_sigma=1.0) if args.noise == "full" else base.noise
