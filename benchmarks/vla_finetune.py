@@ -9,7 +9,8 @@ The checkpoint is served by `arli serve --backend lerobot` in its own process (p
 aloha/transfer_cube with `base_server` pointing at it: the paper's d = 20, d_rl = 10, e = 25, H = 50,
 pi_rl's latent the VLA's repeated noise (32 per step: `max_action_dim`), warm-up N(0, 0.3^2),
 evaluation over `cpu_aloha`'s 50 episodes per seed every `--eval-every` env steps with pi_rl's mean
-noise. The summary has the Kinetix finetuning schema; runs resume from `--runs`.
+noise. The summary has the Kinetix finetuning schema; runs resume from `--runs`. Each run keeps
+pi_rl's actor after every evaluation, for `arli analyze <runs>/cpu_aloha/arli` (with the same server up).
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ def main(argv=None) -> None:
         kinetix_finetune.main(["--preset", "cpu_aloha", "--tasks", "aloha/transfer_cube", "--methods", *args.methods,
                                "--workers", "1", "--seeds", *args.seeds, "--env-steps", args.env_steps,
                                "--eval-every", args.eval_every, "--runs", args.runs, "--out", args.out,
-                               "--set", f"base_server=127.0.0.1:{args.port}"])
+                               "--set", f"base_server=127.0.0.1:{args.port}", "keep_checkpoints=true"])
     finally:
         proc.terminate()
         proc.wait(timeout=30)
