@@ -67,7 +67,8 @@ def test_a_served_base_needs_a_host_env():
 def test_arli_trains_on_aloha_against_a_served_vla(ckpt, tmp_path, monkeypatch):
     """`train.finetune` with `base_server`: the step clock calls the VLA behind the server with the
     env's views, pi_rl's latent is the VLA's repeated noise (32 per step, not the 14 joints), the
-    run records what the server serves and resumes against it."""
+    run records what the server serves and resumes against it, and `arli analyze` replays its kept
+    checkpoints on held-out episodes played against the same server."""
     import jax
 
     from arli import loop, presets, train
@@ -87,7 +88,7 @@ def test_arli_trains_on_aloha_against_a_served_vla(ckpt, tmp_path, monkeypatch):
             sac=SACConfig(hidden=16, depth=1, num_critics=2, batch_size=8, utd=1, encoder_filters=4, encoder_layers=2,
                           encoder_features=8),
             num_envs=1, env_steps=40, warmup_transitions=4, eval_every=20, eval_episodes=1, buffer_capacity=64,
-            seeds=(0,))
+            seeds=(0,), keep_checkpoints=True)
         summary = train.finetune(run, tmp_path / "run", progress=False)
         assert summary["env_steps"] >= 40 and len(summary["curve"]) >= 2
         env, spec, policy = train.setup(run)
@@ -102,6 +103,12 @@ def test_arli_trains_on_aloha_against_a_served_vla(ckpt, tmp_path, monkeypatch):
         assert config["base_server"] == run.base_server
         more = train.finetune(dataclasses.replace(run, env_steps=60), tmp_path / "run", resume=True, progress=False)
         assert more["env_steps"] >= 60
+        from arli import analysis
+
+        r = analysis.analyze(tmp_path / "run", per_kind=1, max_episodes=1)
+        assert r["latent_dimensions"] == 32 and len(r["checkpoint_iterations"]) >= 3
+        (e,) = r["episodes"]
+        assert len(e["kl_per_dimension"]) == 32 and np.asarray(e["mean_heatmap"]).shape == (len(r["checkpoint_iterations"]), e["steps"])
     finally:
         proc.terminate()
         proc.wait(timeout=30)

@@ -81,12 +81,12 @@ def held_out_episodes(env, spec, policy, agent: sac.SACAgent, seed: int, per_kin
     """Up to `per_kind` successful and `per_kind` failed episodes of the final pi_rl (sampled noise),
     each with its inference steps' RL states, from keys of their own."""
     from arli.drivers.host import Engine, cycles
-    from arli.policies.protocol import FlowBackend
+    from arli.loop import host_backend
 
     key = jax.random.fold_in(jax.random.PRNGKey(seed), 0xA11A)  # no training or evaluation key derives from this
     found: dict[bool, list[dict]] = {True: [], False: []}
     states, ep = [], 0
-    for out in cycles(env, Engine(spec, FlowBackend(policy), agent, act_mode="policy"), key):
+    for out in cycles(env, Engine(spec, host_backend(policy), agent, act_mode="policy"), key):
         if out.transition is not None:
             states.append(np.asarray(out.transition["obs"]))
         if out.episode_over:

@@ -16,13 +16,13 @@ from arli.config import ConfigError
 def record(env, spec, policy, agent, act_mode: str, key: jax.Array, episodes: int) -> tuple[list[list[np.ndarray]], list[bool]]:
     """Frames of `episodes` episodes (from the reset on) and whether each succeeded."""
     from arli.drivers.host import Engine, cycles
-    from arli.policies.protocol import FlowBackend
+    from arli.loop import host_backend
 
     if not hasattr(env, "frame"):
         raise ConfigError(f"{type(env).__name__} cannot draw its states (no `frame`); videos need Kinetix or Aloha")
     frames: list[list[np.ndarray]] = [[]]
     successes: list[bool] = []
-    for out in cycles(env, Engine(spec, FlowBackend(policy), agent, act_mode), key,
+    for out in cycles(env, Engine(spec, host_backend(policy), agent, act_mode), key,
                       on_step=lambda state: frames[-1].append(np.asarray(env.frame(state)))):
         if out.episode_over:
             successes.append(bool(out.success))
