@@ -19,7 +19,9 @@ the shipped swimmer policy asynchronous execution without RTC starts near 0 succ
 Successes per hour: over the last 20 ended episodes, 3600 * successes / (sum of the successes'
 durations + failures * 2 * mean success duration) (`arli.runtime.episodes.successes_per_hour`).
 Writes `<out-dir>/summary.json` (per method: success per episode, durations, successes per hour of
-the last 20 and its curve over robot time, the learner's progress, d and d_rl) and
+the last 20 and its curve over robot time, the learner's progress, d and d_rl, and the episodes,
+successes and mean |w| of the episodes played with warm-up noise only against those in which a
+published pi_rl chose the noise) and
 `<out-dir>/summary.png`. Timings depend on the machine and its load; nothing is asserted.
 """
 
@@ -130,13 +132,27 @@ def run_seed(a: argparse.Namespace, method: str, seed: int, run_dir: Path, timin
               flush=True)
         s = online.run_online(cfg, run_dir, resume=(run_dir / "config.json").exists())
     s = s or json.loads((run_dir / "summary.json").read_text())
-    return {**curves(run_dir), "learner": s["learner"], "timing": s["timing"], "runtime": s["runtime"],
-            "actor": s["actor"], "run_dir": str(run_dir), "seed": seed}
+    return {**curves(run_dir), "by_noise_source": by_noise_source(run_dir), "learner": s["learner"], "timing": s["timing"],
+            "runtime": s["runtime"], "actor": s["actor"], "run_dir": str(run_dir), "seed": seed}
+
+
+def by_noise_source(run_dir: Path) -> dict:
+    """A run's ended episodes split by what chose the noise: warm-up noise only (no pi_rl published
+    yet) or a published pi_rl for at least one decision; episodes, successes and the mean |w| over
+    their decisions."""
+    parts: dict[str, list] = {"warmup_noise": [], "pi_rl": []}
+    for path in episodes.list_episodes(run_dir):
+        ep = episodes.read(path)
+        if ep.meta["finished"]:
+            parts["pi_rl" if ep.meta["policy_decisions"] > 0 else "warmup_noise"].append(ep)
+    return {k: {"episodes": len(eps), "successes": int(sum(e.meta["success"] for e in eps)),
+                "mean_abs_w": float(np.abs(np.concatenate([e.arrays["w"] for e in eps])).mean()) if eps else None}
+            for k, eps in parts.items()}
 
 
 def aggregate(per_seed: list[dict], n: int) -> dict:
-    """Success per episode (first n) averaged over seeds, and successes per hour (last 20 of the
-    first n) with its standard error."""
+    """Success per episode (first n) averaged over seeds, successes per hour (last 20 of the first
+    n) with its standard error, and the episodes and successes of all seeds by noise source."""
     succ = np.asarray([r["success"][:n] for r in per_seed], float)
     sph = np.asarray([episodes.successes_per_hour([{"success": x, "duration_s": t} for x, t in
                                                    zip(r["success"][:n], r["duration_s"][:n])], 20) for r in per_seed])
@@ -145,7 +161,9 @@ def aggregate(per_seed: list[dict], n: int) -> dict:
     return {"episodes": n, "seeds": [r["seed"] for r in per_seed], "success_per_episode_mean": succ.mean(0).tolist(),
             "success_first20": {"mean": float(first.mean()), "stderr": stderr(first)},
             "success_last20": {"mean": float(last.mean()), "stderr": stderr(last)},
-            "successes_per_hour_last20": {"mean": float(sph.mean()), "stderr": stderr(sph), "per_seed": sph.tolist()}}
+            "successes_per_hour_last20": {"mean": float(sph.mean()), "stderr": stderr(sph), "per_seed": sph.tolist()},
+            "by_noise_source": {k: {f: sum(r["by_noise_source"][k][f] for r in per_seed) for f in ("episodes", "successes")}
+                                for k in ("warmup_noise", "pi_rl")}}
 
 
 def main(argv=None) -> None:
