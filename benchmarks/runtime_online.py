@@ -19,7 +19,8 @@ the shipped swimmer policy asynchronous execution without RTC starts near 0 succ
 Successes per hour: over the last 20 ended episodes, 3600 * successes / (sum of the successes'
 durations + failures * 2 * mean success duration) (`arli.runtime.episodes.successes_per_hour`).
 Writes `<out-dir>/summary.json` (per method: success per episode, durations, successes per hour of
-the last 20 and its curve over robot time, the learner's progress, d and d_rl, and the episodes,
+the last 20 and its curve over robot time, the learner's progress and its SAC metrics when pi_rl
+was first published and at the end, d and d_rl, and the episodes,
 successes and mean |w| of the episodes played with warm-up noise only against those in which a
 published pi_rl chose the noise) and
 `<out-dir>/summary.png`. Timings depend on the machine and its load; nothing is asserted.
@@ -132,8 +133,18 @@ def run_seed(a: argparse.Namespace, method: str, seed: int, run_dir: Path, timin
               flush=True)
         s = online.run_online(cfg, run_dir, resume=(run_dir / "config.json").exists())
     s = s or json.loads((run_dir / "summary.json").read_text())
-    return {**curves(run_dir), "by_noise_source": by_noise_source(run_dir), "learner": s["learner"], "timing": s["timing"],
-            "runtime": s["runtime"], "actor": s["actor"], "run_dir": str(run_dir), "seed": seed}
+    return {**curves(run_dir), "by_noise_source": by_noise_source(run_dir), "learner": s["learner"],
+            "sac_diagnostics": sac_diagnostics(run_dir), "timing": s["timing"], "runtime": s["runtime"], "actor": s["actor"],
+            "run_dir": str(run_dir), "seed": seed}
+
+
+def sac_diagnostics(run_dir: Path) -> dict:
+    """The learner's SAC metrics (temperature, entropy, |w|, Q, losses) when pi_rl was first
+    published and at the run's end, from its `learner/metrics.jsonl`."""
+    rows = checkpoint.read_jsonl(run_dir / "learner" / "metrics.jsonl") if (run_dir / "learner" / "metrics.jsonl").exists() else []
+    pick = lambda r: {k: v for k, v in r.items() if k.startswith(("learner/actor/", "learner/critic/", "learner/gradient_steps"))}  # noqa: E731
+    online_rows = [r for r in rows if r.get("learner/phase") == "online"]
+    return {"at_publication": pick(online_rows[0]) if online_rows else None, "at_end": pick(rows[-1]) if rows else None}
 
 
 def by_noise_source(run_dir: Path) -> dict:
