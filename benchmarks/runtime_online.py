@@ -141,7 +141,8 @@ def run_seed(a: argparse.Namespace, method: str, seed: int, run_dir: Path, timin
 def sac_diagnostics(run_dir: Path) -> dict:
     """The learner's SAC metrics (temperature, entropy, |w|, Q, losses) when pi_rl was first
     published and at the run's end, from its `learner/metrics.jsonl`."""
-    rows = checkpoint.read_jsonl(run_dir / "learner" / "metrics.jsonl") if (run_dir / "learner" / "metrics.jsonl").exists() else []
+    path = run_dir / "learner" / "metrics.jsonl"
+    rows = checkpoint.read_jsonl(path) if path.exists() else []
     pick = lambda r: {k: v for k, v in r.items() if k.startswith(("learner/actor/", "learner/critic/", "learner/gradient_steps"))}  # noqa: E731
     online_rows = [r for r in rows if r.get("learner/phase") == "online"]
     return {"at_publication": pick(online_rows[0]) if online_rows else None, "at_end": pick(rows[-1]) if rows else None}

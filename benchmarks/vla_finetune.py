@@ -10,7 +10,8 @@ aloha/transfer_cube with `base_server` pointing at it: the paper's d = 20, d_rl 
 pi_rl's latent the VLA's repeated noise (32 per step: `max_action_dim`), warm-up N(0, 0.3^2),
 evaluation over `cpu_aloha`'s 50 episodes per seed every `--eval-every` env steps with pi_rl's mean
 noise. The summary has the Kinetix finetuning schema; runs resume from `--runs`. Each run keeps
-pi_rl's actor after every evaluation, for `arli analyze <runs>/cpu_aloha/arli` (with the same server up).
+pi_rl's actor after every evaluation, for `arli analyze --run-dir <runs>/cpu_aloha/aloha_transfer_cube/arli`
+(with the same server up).
 """
 
 from __future__ import annotations
