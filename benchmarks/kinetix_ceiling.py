@@ -98,7 +98,8 @@ def main() -> None:
     if summary.get("conditions") != conditions:
         summary = {"conditions": conditions, "levels": {}}
     summary |= {"benchmark": "kinetix_ceiling", "machine": checkpoint.machine()}
-    summary["commands"] = list(dict.fromkeys([*summary.get("commands", []), "python " + " ".join(sys.argv)]))
+    command = "python " + " ".join(sys.argv)
+    summary["commands"] = list(dict.fromkeys([*summary.get("commands", []), command]))
     t_start = time.time()
     for level in args.levels:
         cfg = dataclasses.replace(base_cfg, env=registry.task_env(level))
@@ -120,6 +121,7 @@ def main() -> None:
                         t0 = time.time()
                         success = run_batch(key)
                         cell["batches"].append(int(success.sum()))
+                        cell["commands"] = list(dict.fromkeys([*cell.get("commands", []), command]))  # what made its batches
                         cell["wall_s"] += time.time() - t0
                         _finish(cell)
                         rec["references"] = references(level)
